@@ -69,10 +69,22 @@ def build(algo: str, dof: int, preset_name: str, angles: str, kinematics: str, i
 
 
 def timed_sweep(trainer, sweep):
+  """One vmapped call over the sweep: (states, metrics, {seconds, compile_s, run_s}).
+
+  On one device the program is compiled ahead of time, so compilation and the run are
+  timed apart; over several devices only the total is measured."""
   start = time.perf_counter()
-  states, metrics = run_sweep(trainer.train, sweep, shard=jax.device_count() > 1)  # one vmapped call, split over devices
+  if jax.device_count() > 1:
+    states, metrics = run_sweep(trainer.train, sweep, shard=True)  # split over devices
+    metrics = jax.device_get(metrics)
+    total = time.perf_counter() - start
+    return states, metrics, dict(seconds=total, compile_s=None, run_s=None)
+  compiled = jax.jit(jax.vmap(trainer.train)).lower(sweep.keys, sweep.hparams).compile()
+  compiled_at = time.perf_counter()
+  states, metrics = compiled(sweep.keys, sweep.hparams)
   metrics = jax.device_get(metrics)
-  return states, metrics, time.perf_counter() - start
+  end = time.perf_counter()
+  return states, metrics, dict(seconds=end - start, compile_s=compiled_at - start, run_s=end - compiled_at)
 
 
 def greedy_trajectories(env, learner, num_steps: int, states, hparams, runs: int):
@@ -169,15 +181,20 @@ def print_row(row: dict):
   first = "-" if row["first_success_mean"] is None else f"{row['first_success_mean']:.1f}"
   print(f"{row['label']:>22} {row['runs']:>4} {row['success_ever']:>5.2f} {row['success_final']:>5.2f} {first:>6} "
         f"{row['dict_final_mean']:>7.1f} {row['dictionary_full_runs']:>4} {row['best_test_reward_median']:>9.2f} "
-        f"{row['test_reward_final_median']:>9.2f} {row['seconds']:>7.1f}", flush=True)
+        f"{row['test_reward_final_median']:>9.2f} {row['seconds']:>7.1f} {_opt(row['compile_s']):>7} {_opt(row['run_s']):>7}",
+        flush=True)
 
 
-HEADER = f"{'run group':>22} {'runs':>4} {'ever':>5} {'final':>5} {'first':>6} {'dict':>7} {'full':>4} {'best r':>9} {'final r':>9} {'s':>7}"
+def _opt(seconds):
+  return "-" if seconds is None else f"{seconds:.1f}"
 
 
-def base_row(study, args, preset, cfg, env, learner, seconds):
+HEADER = f"{'run group':>22} {'runs':>4} {'ever':>5} {'final':>5} {'first':>6} {'dict':>7} {'full':>4} {'best r':>9} {'final r':>9} {'s':>7} {'compile':>7} {'run':>7}"
+
+
+def base_row(study, args, preset, cfg, env, learner, timing):
   return dict(study=study, preset=args.preset, angles=args.angles, kinematics=args.kinematics, device=device_label(),
-              seconds=seconds, iterations=cfg.iterations, rollouts=cfg.rollouts, steps=cfg.steps,
+              **timing, iterations=cfg.iterations, rollouts=cfg.rollouts, steps=cfg.steps,
               capacity=getattr(learner.config, "capacity", None), env=env.spec.name,
               hparams={k: float(v) for k, v in preset.hparams._asdict().items()})
 
@@ -190,8 +207,8 @@ def study_dof(args):
       preset, cfg, env, learner = build(algo, dof, args.preset, args.angles, args.kinematics, args.iterations)
       trainer = make_trainer(env, learner, cfg)
       sweep = make_sweep(preset.hparams, seeds=range(args.seed_offset, args.seed_offset + args.seeds))
-      states, metrics, seconds = timed_sweep(trainer, sweep)
-      row = dict(base_row("dof", args, preset, cfg, env, learner, seconds), label=f"{algo} {dof} DOF", algo=algo, dof=dof,
+      states, metrics, timing = timed_sweep(trainer, sweep)
+      row = dict(base_row("dof", args, preset, cfg, env, learner, timing), label=f"{algo} {dof} DOF", algo=algo, dof=dof,
                  **summarise_runs(metrics), curves=curves(metrics))
       rows.append(row)
       print_row(row)
@@ -236,13 +253,13 @@ def study_grid(args, name: str, values: list[float]):
   preset, cfg, env, learner = build("kdpp", args.dof, args.preset, args.angles, args.kinematics, args.iterations)
   trainer = make_trainer(env, learner, cfg)
   sweep = make_sweep(preset.hparams, seeds=range(args.seed_offset, args.seed_offset + args.seeds), grid={name: values})
-  _, metrics, seconds = timed_sweep(trainer, sweep)
+  _, metrics, timing = timed_sweep(trainer, sweep)
   field = np.asarray(getattr(sweep.host_hparams, name))
   rows, groups = [], {f"KDPP {args.dof} DOF": {}}
   for value in values:
     index = np.flatnonzero(np.isclose(field, value))
     picked = jax.tree.map(lambda x: np.asarray(x)[index], metrics)
-    row = dict(base_row(name, args, preset, cfg, env, learner, seconds), label=f"{name}={value:g}", value=value,
+    row = dict(base_row(name, args, preset, cfg, env, learner, timing), label=f"{name}={value:g}", value=value,
                dof=args.dof, **summarise_runs(picked), curves=curves(picked),
                dictionary_final_per_run=np.asarray(picked["dictionary_size"])[:, -1].tolist())
     rows.append(row)

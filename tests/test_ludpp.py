@@ -44,13 +44,16 @@ CASES = [("sadpp", "iteration", "active"), ("sadpp", "iteration", "residual"),
          ("lspi", "iteration", "residual"), ("lspi", "cumulative", "active")]
 
 
+@pytest.mark.parametrize("solver", ["primal", "dual"])
 @pytest.mark.parametrize("rule, active_set, targets", CASES)
-def test_one_fit_equals_numpy_reference(x64, rule, active_set, targets):
-  """Three fits; the third is recomputed from θ_2 in NumPy (NNS by brute force)."""
+def test_one_fit_equals_numpy_reference(x64, rule, active_set, targets, solver):
+  """Three fits; the third is recomputed from θ_2 in NumPy (NNS by brute force), by the
+  primal cap × cap solve and by the dual N × N one (blocks of 5 slots: a padded tail)."""
   spec = LineWorld().spec
   grid = _grid(spec)
   num = 2
-  learner = local_learner(rule, spec, grid=grid, num_nearest=num, capacity=32, active_set=active_set, targets=targets)
+  learner = local_learner(rule, spec, grid=grid, num_nearest=num, capacity=32, active_set=active_set, targets=targets,
+                          solver=solver, block=5)
   hp = HP.as_arrays()
   batches = _random_batches(np.random.default_rng(4), 3, 6)
   buffer = buffer_init(24, 1)
@@ -179,6 +182,10 @@ def test_config_validation():
     LUDPPConfig(grid=grid, targets="full")
   with pytest.raises(ValueError, match="metric"):
     LUDPPConfig(grid=grid, metric="cosine")
+  with pytest.raises(ValueError, match="solver"):
+    LUDPPConfig(grid=grid, solver="woodbury")
+  with pytest.raises(ValueError, match="block"):
+    LUDPPConfig(grid=grid, block=0)
   with pytest.raises(ValueError, match="rule"):
     local_learner("lspe", spec, grid=grid)
 
@@ -226,3 +233,23 @@ def test_invalid_nearest_and_grid_raise_before_tracing():
              dict(action_width=float("inf"))):
     with pytest.raises(ValueError, match="widths must be finite and > 0"):
       rbf_grid(spec, low=-1, high=1, **kw)
+
+
+@pytest.mark.parametrize("make", [ludpp, lulspi])
+def test_dual_active_solve_equals_primal_over_a_run(x64, make):
+  """A whole training run (exploration depends on every θ_k) is the same with either solve."""
+  env = LineWorld()
+  grid = _grid(env.spec)
+  cfg = TrainConfig(iterations=5, rollouts=2, steps=15)
+  hp = HParams(eta=1.0, eta_explore=1.0, gamma=0.9, sigma=0.05).as_arrays()
+  key = jax.random.PRNGKey(5)
+  runs = {}
+  for solver in ("primal", "dual"):
+    learner = make(env.spec, grid=grid, num_nearest=3, capacity=40, solver=solver, block=16)
+    runs[solver] = jax.jit(make_train(env, learner, cfg))(key, hp)
+  (state_p, m_p), (state_d, m_d) = runs["primal"], runs["dual"]
+  theta_p, theta_d = np.asarray(state_p.learner_state.theta), np.asarray(state_d.learner_state.theta)
+  assert np.abs(theta_p).max() > 1e-3
+  np.testing.assert_allclose(theta_d, theta_p, rtol=1e-8, atol=1e-10)
+  np.testing.assert_array_equal(np.asarray(state_d.buffer.data.action), np.asarray(state_p.buffer.data.action))
+  np.testing.assert_allclose(np.asarray(m_d["test_reward"]), np.asarray(m_p["test_reward"]), rtol=1e-10, atol=1e-10)

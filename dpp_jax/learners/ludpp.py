@@ -44,8 +44,20 @@ Conventions:
     (`features.contract`) with ``"iteration"``, O(capacity·(d_s + A)) from the active set
     with ``"cumulative"``.
   - The regulariser is σ²·N·I on the active block, N the number of reused samples (Alg. 5
-    line 12); unused slots get a unit diagonal and weight 0. Solves: Cholesky for LUDPP,
-    LU for LULSPI (A is not symmetric); O(N·cap² + cap³).
+    line 12); unused slots get a unit diagonal and weight 0.
+  - Two exact forms of the active solve (``LUDPPConfig.solver``), as in
+    `dpp_jax.learners.linear`:
+      ``"primal"``: A [cap, cap] accumulated over the buffer and solved, Cholesky for LUDPP,
+        LU for LULSPI (A is not symmetric); O(N·cap² + cap³) time, O(cap²) memory.
+      ``"dual"``: the same θ(i_active) from an N×N system over the buffer rows (N its
+        capacity), with Φ' [N, cap] the active features and W = diag(w):
+          ridge (eq. 5.2, Woodbury):  θ' = Φ'ᵀW (W K W + λI)⁻¹ W y,      K = Φ'Φ'ᵀ;
+          LSTD-Q (push-through):      θ' = Φ'ᵀW ((K − γK'_π) W + λI)⁻¹ r̃,  K'_π = Φ'_πΦ'ᵀ,
+        K accumulated over column blocks of the active set (`active_sample_gram`), so
+        Φ' is never held whole: O(N²·cap + N³) time, O(N² + N·block) memory. This is the
+        form for the thesis's finger (§4.3.3: P_NNS = 500, ~10⁵ active RBFs against
+        N ≤ 5000 samples), where the primal block is 3 × 39 GB.
+    Both agree to round-off for σ > 0 (tests/test_ludpp.py, float64).
 """
 
 from __future__ import annotations
@@ -77,6 +89,7 @@ from dpp_jax.solvers import HIGHEST
 
 ActiveMode = Literal["iteration", "cumulative"]
 Targets = Literal["active", "residual"]
+Solver = Literal["primal", "dual"]
 _SENTINEL = 2**31 - 1  # larger than any flat index (M < 2^31)
 
 
@@ -93,6 +106,9 @@ class LUDPPConfig:
     metric: NNS distance, ``"feature"`` (Σ‖Δ‖²/ξ², i.e. largest φ) or ``"euclidean"``.
     targets: ``"residual"`` (default) or ``"active"`` (line 7 literally); see the module
       docstring.
+    solver: ``"primal"`` (cap × cap system) or ``"dual"`` (N × N over the buffer rows);
+      see the module docstring. Dual pays when the active capacity exceeds the buffer's.
+    block: active slots per column block of the dual Gram (memory O(N·block)).
   """
 
   grid: RBFGrid | None = None
@@ -101,6 +117,8 @@ class LUDPPConfig:
   active_set: ActiveMode = "iteration"
   metric: Metric = "feature"
   targets: Targets = "residual"
+  solver: Solver = "primal"
+  block: int = 2048
 
   def __post_init__(self):
     if not isinstance(self.grid, RBFGrid):
@@ -114,6 +132,9 @@ class LUDPPConfig:
       raise ValueError(f"targets must be 'active' or 'residual', got {self.targets!r}")
     if self.metric not in ("feature", "euclidean"):
       raise ValueError(f"metric must be 'feature' or 'euclidean', got {self.metric!r}")
+    if self.solver not in ("primal", "dual"):
+      raise ValueError(f"solver must be 'primal' or 'dual', got {self.solver!r}")
+    check_positive_int("block", self.block)
 
 
 class ActiveSet(NamedTuple):
@@ -186,6 +207,58 @@ def active_set_insert(active: ActiveSet, candidates: jax.Array) -> tuple[ActiveS
   return grown, num_added
 
 
+def _active_blocks(active: ActiveSet, block: int) -> tuple[jax.Array, jax.Array]:
+  """The slots as [num_blocks, block] index and mask arrays (the tail padded as unused)."""
+  capacity = active.index.shape[0]
+  block = min(block, capacity)
+  num_blocks = -(-capacity // block)
+  pad = num_blocks * block - capacity
+  return (jnp.pad(active.index, (0, pad)).reshape(num_blocks, block),
+          jnp.pad(active.mask, (0, pad)).reshape(num_blocks, block))
+
+
+def _block_features(grid: RBFGrid, obs, action, index, mask, dtype):
+  """[N, block] φ_c(s_n, a_n) of the centres `index`; unused slots give 0."""
+  phi = jax.vmap(lambda o, a: features.features_at(grid, o, a, index))(obs, action)
+  return phi * mask.astype(dtype)[None, :]
+
+
+def active_sample_gram(grid: RBFGrid, active: ActiveSet, block: int, rows, cols=None) -> jax.Array:
+  """K[n, m] = Σ_{c ∈ i_active} φ_c(x_n) φ_c(x'_m), [N_rows, N_cols], over column blocks.
+
+  Args:
+    rows, cols: (obs [N, d_s], action [N]) pairs; ``cols=None`` means cols = rows (the
+      block's features are then computed once).
+  Only the blocks that hold used slots run (a dynamic trip count).
+  """
+  index_blocks, mask_blocks = _active_blocks(active, block)
+  width = index_blocks.shape[1]
+  dtype = rows[0].dtype
+  num_cols = rows[0].shape[0] if cols is None else cols[0].shape[0]
+
+  def body(i, gram):
+    phi_rows = _block_features(grid, *rows, index_blocks[i], mask_blocks[i], dtype)
+    phi_cols = phi_rows if cols is None else _block_features(grid, *cols, index_blocks[i], mask_blocks[i], dtype)
+    return gram + jnp.matmul(phi_rows, phi_cols.T, precision=HIGHEST)
+
+  num_blocks = (active.size + width - 1) // width
+  return jax.lax.fori_loop(0, num_blocks, body, jnp.zeros((rows[0].shape[0], num_cols), dtype))
+
+
+def active_weights_from_dual(grid: RBFGrid, active: ActiveSet, block: int, rows, coef) -> jax.Array:
+  """θ' = Φ'ᵀ coef, [cap], Φ' the active features of `rows` (computed block by block)."""
+  index_blocks, mask_blocks = _active_blocks(active, block)
+  num_blocks, width = index_blocks.shape
+  capacity = active.index.shape[0]
+
+  def body(i, theta):
+    phi = _block_features(grid, *rows, index_blocks[i], mask_blocks[i], coef.dtype)
+    return theta.at[i].set(jnp.matmul(phi.T, coef, precision=HIGHEST))
+
+  theta = jax.lax.fori_loop(0, (active.size + width - 1) // width, body, jnp.zeros((num_blocks, width), coef.dtype))
+  return theta.reshape(-1)[:capacity]
+
+
 def local_learner(rule: Rule, spec: EnvSpec, config: LUDPPConfig | None = None, **overrides) -> Learner:
   """Builds LUDPP (``rule="sadpp"``) or LULSPI (``rule="lspi"``); see the module docstring.
 
@@ -223,6 +296,17 @@ def local_learner(rule: Rule, spec: EnvSpec, config: LUDPPConfig | None = None, 
     if cumulative:
       return active_prefs(state.theta[state.active.index], state.active, obs, batch_size)
     return map_rows(lambda o: features.contract(grid, state.theta, o), obs, batch_size)
+
+  def dual_solve(active: ActiveSet, data: Transitions, w, quantity, reward, reg, hparams: HParams):
+    """The active block's weights by the N × N dual system (module docstring, "dual")."""
+    rows = (data.obs, data.action)
+    gram = active_sample_gram(grid, active, config.block, rows)
+    if rule == "sadpp":
+      coef = masked_solve(gram, quantity, reg, w, symmetric=True)
+    else:
+      gram_next = active_sample_gram(grid, active, config.block, (data.next_obs, quantity), rows)
+      coef = masked_solve(gram - hparams.gamma * gram_next, reward, reg, w, symmetric=False)
+    return active_weights_from_dual(grid, active, config.block, rows, coef * w)
 
   def init(key, hparams: HParams) -> LUDPPState:
     del key, hparams  # θ_0 = 0, no active RBF (Alg. 5 line 1).
@@ -265,14 +349,17 @@ def local_learner(rule: Rule, spec: EnvSpec, config: LUDPPConfig | None = None, 
       reward = data.reward
 
     # 3. θ_{k+1}(i_active) = A⁻¹B (lines 12–14).
-    phi_fn = jax.vmap(lambda o, a: features.features_at(grid, o, a, active.index))
-    used = active.mask.astype(w.dtype)
-    if rule == "sadpp":
-      a, b = accumulate_system(phi_fn, capacity, buffer, chunk, quantity * w)
-      theta_active = masked_solve(a, b, reg, used, symmetric=True)
+    if config.solver == "dual":
+      theta_active = dual_solve(active, data, w, quantity, reward, reg, hparams)
     else:
-      a, b = accumulate_system(phi_fn, capacity, buffer, chunk, reward, quantity, hparams.gamma)
-      theta_active = masked_solve(a, b, reg, used, symmetric=False)
+      phi_fn = jax.vmap(lambda o, a: features.features_at(grid, o, a, active.index))
+      used = active.mask.astype(w.dtype)
+      if rule == "sadpp":
+        a, b = accumulate_system(phi_fn, capacity, buffer, chunk, quantity * w)
+        theta_active = masked_solve(a, b, reg, used, symmetric=True)
+      else:
+        a, b = accumulate_system(phi_fn, capacity, buffer, chunk, reward, quantity, hparams.gamma)
+        theta_active = masked_solve(a, b, reg, used, symmetric=False)
     finite = jnp.all(jnp.isfinite(theta_active))
     slots = jnp.where(active.mask & finite, active.index, m)  # out of range: dropped
     theta = state.theta.at[slots].set(theta_active, mode="drop")
