@@ -83,7 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--prior", choices=["zero", "mean", "min"], help="kernel learners: the value of Ψ away from data")
   p.add_argument("--rbf-per-dim", type=int, default=9, help="RBF-grid learners: centres per state dimension (default 9)")
   p.add_argument("--solver", choices=["primal", "dual"], default="primal",
-                 help="sadpp/lspi/lspe: primal (M x M) or exact dual (N x N, any grid size, eq. 5.2)")
+                 help="sadpp/lspi/lspe: primal (M x M) or exact dual (N x N, any grid size, eq. 5.2); "
+                      "ludpp/lulspi: the active block's solve, primal (cap x cap) or dual (N x N)")
   p.add_argument("--nearest", type=int, default=10, help="ludpp/lulspi: P_NNS nearest RBFs per new sample (eq. 4.5)")
   p.add_argument("--active-capacity", type=int, default=4096, help="ludpp/lulspi: active-set capacity")
   p.add_argument("--out", default="runs/latest", help="output directory (default: runs/latest)")
@@ -118,7 +119,7 @@ def learner_options(args, env, preset, train_cfg) -> dict:
 
     options = dict(grid=default_grid(env.spec, per_state_dim=args.rbf_per_dim))
     if args.algo in ("ludpp", "lulspi"):
-      options.update(num_nearest=args.nearest, capacity=args.active_capacity)
+      options.update(num_nearest=args.nearest, capacity=args.active_capacity, solver=args.solver)
     else:
       options["solver"] = args.solver
       if args.solver == "dual":

@@ -198,6 +198,9 @@ def main():
   p.add_argument("--num-nearest", type=int, default=None, help="P_NNS (thesis 500; --small 10)")
   p.add_argument("--capacity", type=int, default=None,
                  help="active-set capacity (default min(M, I·J·P_NNS))")
+  p.add_argument("--solver", choices=("auto", "primal", "dual"), default="auto",
+                 help="active-block solve (dpp_jax.learners.ludpp): auto = dual when the capacity exceeds the buffer")
+  p.add_argument("--block", type=int, default=2048, help="active slots per block of the dual Gram")
   p.add_argument("--eta", type=float, default=1e-4)
   p.add_argument("--eta-explore", type=float, default=0.01)
   p.add_argument("--sigma", type=float, default=0.01)
@@ -217,12 +220,15 @@ def main():
   grid = features.default_grid(spec, per_state_dim=args.per_dim)
   cfg = TrainConfig(iterations=args.iterations, rollouts=args.rollouts, steps=args.steps)
   capacity = args.capacity or min(grid.size, cfg.samples_per_iteration * num_nearest)
-  learner = with_random_init(ludpp(spec, grid=grid, num_nearest=num_nearest, capacity=capacity),
-                             args.theta0_scale)
+  solver = args.solver
+  if solver == "auto":
+    solver = "dual" if capacity > cfg.buffer_capacity else "primal"
+  learner = with_random_init(ludpp(spec, grid=grid, num_nearest=num_nearest, capacity=capacity, solver=solver,
+                                   block=args.block), args.theta0_scale)
   hparams = HParams(eta=args.eta, eta_explore=args.eta_explore, gamma=args.gamma, sigma=args.sigma)
   sweep = make_sweep(hparams, seeds=range(args.seed, args.seed + args.reps))
   print(f"device {device_name()}, jax {jax.__version__}; grid {grid.shape} = {grid.size} RBFs, "
-        f"P_NNS {num_nearest}, capacity {capacity}, {args.reps} reps × {cfg.iterations} iterations × "
+        f"P_NNS {num_nearest}, capacity {capacity} ({solver} solve), {args.reps} reps × {cfg.iterations} iterations × "
         f"{cfg.rollouts}×{cfg.steps} samples", flush=True)
 
   chunk = 1 if args.sequential else args.reps
@@ -263,7 +269,7 @@ def report(args, env, learner, grid, cfg, metrics, learner_state, hparams0, num_
   reward = metrics["test_reward"]
   summary = dict(
     device=device_name(), jax=jax.__version__, grid_size=grid.size, num_nearest=num_nearest,
-    capacity=capacity, reps=reps, iterations=cfg.iterations, rollouts=cfg.rollouts,
+    capacity=capacity, solver=learner.config.solver, reps=reps, iterations=cfg.iterations, rollouts=cfg.rollouts,
     steps=cfg.steps, sequential=args.sequential,
     hparams=dict(eta=args.eta, eta_explore=args.eta_explore, sigma=args.sigma,
                  gamma=args.gamma, theta0_scale=args.theta0_scale),
