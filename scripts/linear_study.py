@@ -15,7 +15,7 @@ its repetitions (`dpp_jax.sweep.make_sweep` / `run_sweep`).
           P_NNS ∈ --nearest (100, 10, 1); mean active fraction per iteration.
   fig4_6  §4.2.2, Figs. 4.6, 4.8, 4.9: the reacher with the 3^n all-joints actions, 9 RBFs
           per state and 3 per action dimension (2-DOF 729, 3-DOF 19683, 4-DOF 531441),
-          10×50 samples per iteration; SADPP/LSPI (not at 4 DOF) and LUDPP/LULSPI over
+          10×50 samples per iteration; SADPP/LSPI (at 4 DOF exact dual SADPP only) and LUDPP/LULSPI over
           P_NNS; success rates, curves and active fractions beside the thesis's numbers.
   bench   seconds per iteration and compiled memory (XLA `memory_analysis`) of SADPP
           (primal, dual), LUDPP and LULSPI at the study sizes.
@@ -105,7 +105,7 @@ SMALL = {
 }
 FIG4_6_ALGOS = {2: "sadpp,lspi,ludpp@1,ludpp@10,ludpp@50,ludpp@100,lulspi@1,lulspi@10,lulspi@50,lulspi@100",
                 3: "sadpp,lspi,ludpp@1,ludpp@10,ludpp@100,ludpp@1000,lulspi@1,lulspi@10,lulspi@100,lulspi@1000",
-                4: "ludpp@1,ludpp@10,ludpp@100,ludpp@1000,lulspi@1,lulspi@10,lulspi@100,lulspi@1000"}
+                4: "sadpp-dual,ludpp@1,ludpp@10,ludpp@100,ludpp@1000,lulspi@1,lulspi@10,lulspi@100,lulspi@1000"}
 
 
 def device_label() -> str:
@@ -168,7 +168,9 @@ def active_capacity(grid_size: int, samples: int, num_nearest: int, max_active: 
 def build_learner(algo: AlgoSpec, spec, grid, cfg: TrainConfig, max_active: int, **local_options) -> Learner:
   """The learner of `algo` on `grid`. Every check runs here, before anything is traced.
 
-  ``local_options`` (``targets``, ``active_set``) go to `LUDPPConfig`.
+  ``local_options`` (``targets``, ``active_set``, ``solver``) go to `LUDPPConfig`;
+  ``solver="auto"`` (the default) solves the active block in dual form when its capacity
+  exceeds the buffer's (`dpp_jax.learners.ludpp`), in primal form otherwise.
 
   Raises:
     ValueError: P_NNS > M (LUDPPConfig), a primal grid over MAX_PRIMAL_RBFS.
@@ -178,7 +180,10 @@ def build_learner(algo: AlgoSpec, spec, grid, cfg: TrainConfig, max_active: int,
       raise ValueError(f"P_NNS={algo.num_nearest} is out of range: allowed 1 <= P_NNS <= M = {grid.size} RBFs")
     make = ludpp if algo.name == "ludpp" else lulspi
     cap = active_capacity(grid.size, cfg.samples_per_iteration, algo.num_nearest, max_active)
-    return make(spec, grid=grid, num_nearest=algo.num_nearest, capacity=cap, **local_options)
+    options = dict(local_options)
+    if options.get("solver", "auto") == "auto":
+      options["solver"] = "dual" if cap > cfg.buffer_capacity else "primal"
+    return make(spec, grid=grid, num_nearest=algo.num_nearest, capacity=cap, **options)
   if algo.name == "sadpp-dual":
     return sadpp(spec, grid=grid, solver="dual", capacity=cfg.buffer_capacity)
   if grid.size > MAX_PRIMAL_RBFS:
@@ -504,7 +509,7 @@ def study_fig3_2(args):
 
 
 def ludpp_options(args) -> dict:
-  return dict(targets=args.targets, active_set=args.active_set)
+  return dict(targets=args.targets, active_set=args.active_set, solver=args.ludpp_solver)
 
 
 def run_grid_study(study, args, env, grid, cfg, algos, hparams, test_steps, tag="", env_params=None):
@@ -605,6 +610,8 @@ BENCH_CASES = {
                      "sadpp,sadpp-dual,ludpp@1,ludpp@10,ludpp@100,ludpp@1000,lulspi@10"),
   "reacher4-531441": (lambda a: envs_mjx.make_env("reacher", dof=4, actions="all_joints", kinematics="analytic"), 9, 10, 50,
                       "sadpp-dual,ludpp@1,ludpp@10,ludpp@100,ludpp@1000,lulspi@10"),
+  # The thesis's hand task (§4.3.3): 8-D state × 4 valve dimensions, 3 per dimension = 3^12.
+  "finger-531441": (lambda a: envs_mjx.make_env("finger"), 3, 5, 50, "sadpp-dual,ludpp@10,ludpp@500"),
 }
 BENCH_SMALL = {  # CPU-sized: fewer samples per iteration on the pendulum's 3600 RBFs, no P = 1000
   "pendulum-363": (5, 200, "sadpp,sadpp-dual,lspi,ludpp@10,lulspi@10"),
@@ -612,6 +619,7 @@ BENCH_SMALL = {  # CPU-sized: fewer samples per iteration on the pendulum's 3600
   "reacher2-729": (10, 50, "sadpp,sadpp-dual,ludpp@10,ludpp@100,lulspi@10"),
   "reacher3-19683": (10, 50, "sadpp-dual,ludpp@1,ludpp@10,lulspi@1"),
   "reacher4-531441": (10, 50, "ludpp@1,lulspi@1"),
+  "finger-531441": (2, 10, "sadpp-dual,ludpp@10"),
 }
 
 
@@ -631,7 +639,7 @@ def memory_bytes(compiled) -> dict:
 def bench_one(env, grid, algo: AlgoSpec, cfg: TrainConfig, hparams, max_active, timed_iterations: int):
   """Seconds per iteration (mean of `timed_iterations` after one warm-up iteration, the
   buffer filling towards `cfg.buffer_capacity`) of one run, and compiled memory."""
-  learner = build_learner(algo, env.spec, grid, cfg, max_active)
+  learner = build_learner(algo, env.spec, grid, cfg, max_active, solver="auto")
   trainer = make_trainer(env, learner, cfg)
   hp = hparams.as_arrays()
   state = trainer.init(jax.random.PRNGKey(0), hp)
@@ -649,6 +657,7 @@ def bench_one(env, grid, algo: AlgoSpec, cfg: TrainConfig, hparams, max_active, 
   return dict(algo=algo.label, rbfs=grid.size, compile_s=compile_s, seconds_per_iteration=float(np.mean(times)),
               seconds_last_iteration=float(times[-1]), samples_final=int(state.buffer.size),
               active_capacity=getattr(learner.config, "capacity", None) if algo.local else None,
+              solver=getattr(learner.config, "solver", None),
               active_count=int(m["active_count"][0]) if "active_count" in m else None, **memory_bytes(compiled))
 
 
@@ -710,6 +719,8 @@ def build_parser():
   p.add_argument("--active-set", default="iteration", choices=("iteration", "cumulative"),
                  help="LUDPP/LULSPI active set: this iteration's NNS (thesis) or the union so far")
   p.add_argument("--max-active", type=int, default=32768, help="cap on the LUDPP active-set capacity")
+  p.add_argument("--ludpp-solver", default="auto", choices=("auto", "primal", "dual"),
+                 help="LUDPP/LULSPI active-block solve; auto: dual when the capacity exceeds the buffer")
   p.add_argument("--eta", type=float, default=None)
   p.add_argument("--eta-explore", type=float, default=None)
   p.add_argument("--sigma", type=float, default=None)
