@@ -86,9 +86,20 @@ def bench_preferences(num_states: int, capacity: int, dof: int, repeats: int = 5
 
   @jax.jit
   def naive(states):
-    x = jnp.concatenate([jnp.repeat(states, a, axis=0), jnp.tile(table, (num_states, 1))], axis=1)
+    # Every (s, a) pair against every entry; states in blocks of 256 so the [256·A, C]
+    # kernel block fits (all 50 000 × 161 pairs at C = 4096 would be 132 GB).
     d = jnp.concatenate([d_s, d_a], axis=1)
-    return jnp.matmul(gaussian_kernel_matrix(x, d, 1.0), alpha, precision=HIGHEST).reshape(num_states, a)
+
+    def block(s):
+      x = jnp.concatenate([jnp.repeat(s, a, axis=0), jnp.tile(table, (s.shape[0], 1))], axis=1)
+      return jnp.matmul(gaussian_kernel_matrix(x, d, 1.0), alpha, precision=HIGHEST).reshape(s.shape[0], a)
+
+    size = min(256, num_states)
+    blocks = states[: num_states - num_states % size].reshape(-1, size, dof)
+    head = jax.lax.map(block, blocks).reshape(-1, a)
+    if num_states % size:
+      head = jnp.concatenate([head, block(states[num_states - num_states % size:])])
+    return head
 
   out = {}
   for name, fn in (("factorised", factorised), ("naive", naive)):

@@ -25,14 +25,14 @@ stage() {  # stage NAME DEFAULT_SECONDS COMMAND...
   tail -25 "$OUT/$name.txt"
 }
 
-ch5() { python3 scripts/ch5_study.py dof --kinematics analytic --preset thesis --seeds "${SEEDS:-100}" "$@"; }
+CH5=(python3 scripts/ch5_study.py dof --kinematics analytic --preset thesis --seeds "${SEEDS:-100}")
 
 for s in "$@"; do
   case $s in
     bench40) stage bench40 100 python3 scripts/bench.py --dofs 40 --batch 1 --kinematics analytic \
                --pref-states 50000 --pref-capacity 1024,4096 --json "$OUT/bench_gpu_40.json" ;;
-    ch5_40) stage ch5_40 420 ch5 --dofs 40 --out /tmp/res/ch5_40 ;;
-    ch5_20) stage ch5_20 330 ch5 --dofs 20 --out /tmp/res/ch5_20 ;;
+    ch5_40) stage ch5_40 420 "${CH5[@]}" --dofs 40 --out /tmp/res/ch5_40 ;;
+    ch5_20) stage ch5_20 330 "${CH5[@]}" --dofs 20 --out /tmp/res/ch5_20 ;;
     linear_bench) stage linear_bench 150 python3 scripts/linear_study.py bench --out /tmp/res/linear_bench ;;
     fig4_4) stage fig4_4 200 python3 scripts/linear_study.py fig4_4 --out /tmp/res/fig4_4 ;;
     fig4_6) stage fig4_6 240 python3 scripts/linear_study.py fig4_6 --dofs "${LINEAR_DOFS:-3,4}" --out /tmp/res/fig4_6 ;;

@@ -1,0 +1,609 @@
+"""KDPP unscrewing a bottle cap with two PAM fingers (thesis §5.3.1, Figs. 5.10–5.11).
+
+The task (`envs_mjx.BottleCap`, ``make_env("bottle_cap", touch=...)``): two PAM-driven
+Shadow hand fingers, three joints each, turn a cap on a hinge; 625 actions (one joint of
+each finger changes its valves per step), steps of 0.25 s, J = 50; the state is 32-D
+with the four touch zones of each fingertip (``touch=True``) or 24-D without
+(``touch=False``); r_t = reward_scale·Δφ, the cap's rotation during the step (rad), and
+an episode stops once the cap has turned 120° (the thesis's stopping criterion
+R_test ≥ 18, "when the cap has rotated more than 120°").
+
+The study (§5.3.1): KDPP (`dpp_jax.learners.kdpp`, Alg. 6) with "the same parameters for
+KDPP as used in the simulation experiment", i.e. the `thesis` preset of §5.2.1 in its
+high-dimensional row (n ≥ 20: I = 10 rollouts, TOL = 0.05; γ = 0.95, σ = 0.1,
+η = η_explore = 0.01, ρ_s = ρ_a = 1, zero prior, feature ridge), 10 rollouts × 50 steps
+per iteration ("10×50 samples"), 10 iterations, 5 repetitions with touch and 5 without.
+Each variant's repetitions are ONE ``jax.jit(jax.vmap(train))`` call over seeds
+(`dpp_jax.sweep.make_sweep`), compiled ahead of time so that compilation and the run are
+timed apart.
+
+Dictionary capacity: by default C = T·I·J (5000), the number of samples a run collects,
+so the dictionary can never fill (the ALD test admits at most one entry per sample) and
+its size is comparable with the thesis's 2493.8 at iteration 10. [C, C] float32 is
+100 MB per matrix per repetition; the Gram matrix and the Cholesky factor of K_DD are
+carried, so 5 vmapped repetitions hold ~2 GB, and the C³ Cholesky is a few seconds per
+iteration on two CPU cores. ``--capacity 4096`` (the thesis preset's 20/40-DOF value)
+is 1.5× cheaper but may fill at iteration 9.
+
+Reported per variant (`<out>/cap_study.json`, a table on stdout):
+  - the learning curve of Fig. 5.10: the greedy test rollout's reward per iteration
+    (mean ± std over repetitions) and the cap rotation it reached, in degrees:
+    rotation = test reward / reward_scale (the rewards telescope to φ_J − φ_0, and the
+    state freezes once the cap passed 120°), success = rotation ≥ 120°;
+  - the dictionary size per iteration (thesis 2493.8 at iteration 10);
+  - compile and run seconds of the vmapped call, seconds per iteration, and the
+    learning computation alone: the T fits of repetition 0 replayed on its final sample
+    buffer (`replay_fits`), unbatched, without the simulation — the analogue of the
+    thesis's "entire computation time was 62.8 seconds" (the real hand's rollouts are not
+    computation);
+  - Fig. 5.11: a t-SNE map (scikit-learn) of the 32-D states of repetition 0's learning
+    samples (all iterations) and its greedy test rollouts, coloured by the learned value
+    V = L_ηΨ (eq. 3.14, `dpp_jax.operators.scaled_log_sum_exp`) of the final Ψ, with the
+    test rollouts of iterations 1, 5, 7 and 9 drawn as arrows as in the thesis's figure.
+    The per-iteration policies come from the replay (the dictionary only grows by
+    appending, so Ψ_k lives on the final dictionary with α_k, b_k).
+Figures: `fig5_10_learning.png`, `fig5_10_dictionary.png`, `fig5_11_tsne.png`.
+
+Saved policies. Repetition 0's final `TrainState` of each variant is a
+`dpp_jax.checkpoint` checkpoint in `<out>/policy_touch` and `<out>/policy_notouch`
+(step = T; its meta is `run_meta(env, learner, config, hparams, **extra)` with extra =
+variant, touch, seed, reward_scale, touch_scale). To replay the learned policy:
+
+    import sys; sys.path.insert(0, "scripts")
+    from cap_study import restore_policy, greedy_rollout
+    policy = restore_policy("docs/results/hand/cap/policy_touch")
+    traj = greedy_rollout(policy)          # obs [J+1, d_s], action [J], reward [J], rotation_deg [J+1]
+
+or, by hand (what `restore_policy` does):
+
+    import jax, jax.numpy as jnp
+    import envs_mjx
+    from dpp_jax import HParams
+    from dpp_jax.checkpoint import Checkpointer, abstract_state, run_meta
+    from dpp_jax.learners import kdpp
+    from dpp_jax.train import TrainConfig, make_trainer
+    ckpt = Checkpointer("docs/results/hand/cap/policy_touch", max_to_keep=None)
+    meta = ckpt.read_meta()
+    x = meta["extra"]
+    env = envs_mjx.make_env("bottle_cap", touch=x["touch"])
+    params = env.default_params()._replace(reward_scale=jnp.float32(x["reward_scale"]),
+                                           touch_scale=jnp.float32(x["touch_scale"]))
+    lc = {k: v for k, v in meta["learner_config"].items() if k != "type"}
+    learner = kdpp(env.spec, **lc)
+    config = TrainConfig(**meta["train_config"])
+    hparams = HParams(**meta["hparams"])
+    trainer = make_trainer(env, learner, config, params)
+    target = abstract_state(trainer, jax.random.PRNGKey(0), hparams.as_arrays())
+    restored = ckpt.restore(target, run_meta(env, learner, config, hparams, **x))
+    psi = learner.preferences(restored.state.learner_state, hparams.as_arrays(), obs)  # [625]
+    action = jnp.argmax(psi)                                                          # greedy
+
+  python scripts/cap_study.py --small                         # CI size, ~1–2 min on 2 CPU cores
+  python scripts/cap_study.py --out docs/results/hand/cap     # the thesis size (5 + 5 reps)
+  python scripts/cap_study.py --reps 20 --out runs/cap_gpu    # GPU: more repetitions, same program
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import os
+import platform
+import shutil
+import time
+from typing import Any, NamedTuple
+
+from dpp_jax._xla_flags import apply_cpu_xla_flags
+
+apply_cpu_xla_flags()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import envs_mjx  # noqa: E402
+from dpp_jax import operators  # noqa: E402
+from dpp_jax.buffer import Buffer, Transitions  # noqa: E402
+from dpp_jax.checkpoint import Checkpointer, abstract_state, run_meta  # noqa: E402
+from dpp_jax.hparams import HParams  # noqa: E402
+from dpp_jax.learners import kdpp  # noqa: E402
+from dpp_jax.presets import get_preset  # noqa: E402
+from dpp_jax.results import write_json  # noqa: E402
+from dpp_jax.sweep import make_sweep, select_run  # noqa: E402
+from dpp_jax.train import TrainConfig, make_trainer, rollout  # noqa: E402
+
+VARIANTS = {"touch": True, "notouch": False}
+THESIS = dict(
+  seconds_total=62.8, iterations=10, dictionary_size_final=2493.8, reps=5, rollouts=10, steps=50,
+  success_rotation_deg=120.0, success_test_reward=18.0, converged_within_iterations=10,
+  touch_better=True, machine="Intel Xeon E5-2697 v2, 250 GB memory, real Shadow hand (§5.3.1)")
+DEFAULTS = dict(reps=5, iterations=10, rollouts=10, steps=50, capacity=None, tsne_points=2000)
+SMALL = dict(reps=2, iterations=2, rollouts=2, steps=8, capacity=None, tsne_points=60)
+ARROW_ITERATIONS = (1, 5, 7, 9)  # the test rollouts drawn in the thesis's Fig. 5.11
+
+
+class Variant(NamedTuple):
+  """One arm of the study: env (touch or not), its params, learner, trainer, sweep."""
+
+  name: str
+  env: Any
+  env_params: Any
+  learner: Any
+  config: TrainConfig
+  trainer: Any
+  sweep: Any
+  extra: dict
+
+
+class Policy(NamedTuple):
+  """A restored policy (`restore_policy`): what a greedy rollout needs."""
+
+  env: Any
+  env_params: Any
+  learner: Any
+  hparams: HParams  # jnp arrays
+  learner_state: Any
+  restored: Any  # the `Restored` of dpp_jax.checkpoint (metrics, step, meta)
+
+
+# ----------------------------------------------------------------------------- setup
+
+
+def device_name() -> str:
+  d = jax.devices()[0]
+  if d.platform == "cpu":
+    return f"cpu:{platform.processor() or platform.machine()} x{os.cpu_count()}"
+  return f"{d.platform}:{getattr(d, 'device_kind', '')}"
+
+
+def thesis_hparams(args) -> HParams:
+  """§5.2.1's values in the n ≥ 20 row (TOL 0.05, as I = 10), with any flag overrides."""
+  hp = get_preset("thesis", 20).hparams
+  overrides = dict(eta=args.eta, eta_explore=args.eta_explore, sigma=args.sigma, tol=args.tol,
+                   state_bandwidth=args.state_bandwidth)
+  return hp._replace(**{k: v for k, v in overrides.items() if v is not None})
+
+
+def learner_settings(args, config: TrainConfig) -> dict:
+  """The thesis preset's KDPP options (zero prior, feature ridge) with capacity C."""
+  settings = dict(get_preset("thesis", 20).learner)
+  settings["capacity"] = args.capacity or config.iterations * config.samples_per_iteration
+  return settings
+
+
+def env_params_for(env, reward_scale: float, touch_scale: float):
+  params = env.default_params()
+  dtype = params.reward_scale.dtype
+  return params._replace(reward_scale=jnp.asarray(reward_scale, dtype), touch_scale=jnp.asarray(touch_scale, dtype))
+
+
+def build_variant(name: str, args) -> Variant:
+  """Env, learner, `TrainConfig`, trainer and the seeds' sweep of one variant."""
+  env = envs_mjx.make_env("bottle_cap", touch=VARIANTS[name])
+  config = TrainConfig(iterations=args.iterations, rollouts=args.rollouts, steps=args.steps)
+  learner = kdpp(env.spec, **learner_settings(args, config))
+  params = env_params_for(env, args.reward_scale, args.touch_scale)
+  sweep = make_sweep(thesis_hparams(args), seeds=range(args.seed_offset, args.seed_offset + args.reps))
+  extra = dict(variant=name, touch=VARIANTS[name], reward_scale=args.reward_scale, touch_scale=args.touch_scale)
+  return Variant(name, env, params, learner, config, make_trainer(env, learner, config, params), sweep, extra)
+
+
+# ----------------------------------------------------------------------------- running
+
+
+def timed_sweep(variant: Variant):
+  """ONE ``jax.jit(jax.vmap(train))`` call over the repetitions, compiled ahead of time.
+
+  Returns:
+    (states [R, ...], host metrics name -> [R, T], compile seconds, run seconds).
+  """
+  sweep = variant.sweep
+  start = time.perf_counter()
+  compiled = jax.jit(jax.vmap(variant.trainer.train)).lower(sweep.keys, sweep.hparams).compile()
+  compiled_at = time.perf_counter()
+  states, metrics = jax.block_until_ready(compiled(sweep.keys, sweep.hparams))
+  end = time.perf_counter()
+  metrics = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
+  return states, metrics, compiled_at - start, end - compiled_at
+
+
+def replay_fits(learner, buffer: Buffer, hparams: HParams, config: TrainConfig):
+  """The T fits of one run, replayed on its final sample buffer (no simulation).
+
+  Iteration k of `dpp_jax.train` fits on the buffer's first (k+1)·I·J rows with rows
+  [k·I·J, (k+1)·I·J) as the new batch; the later rows are masked by `Buffer.size`, so the
+  replay repeats the run's fits (up to float rounding of the vmapped program). Each
+  iteration's Ψ_k is kept as (α_k, b_k, action weights W_k [C, A]) on the final
+  dictionary, which holds iteration k's as its prefix (the ALD dictionary only appends).
+
+  Returns:
+    (final learner state, per-iteration dict: alpha [T, C], offset [T],
+    action_weights [T, C, A], dictionary_size [T], compile seconds, run seconds).
+  """
+  per = config.samples_per_iteration
+
+  def replay(buf: Buffer, hp: HParams):
+    def body(state, k):
+      rows = jax.tree.map(lambda x: jax.lax.dynamic_slice_in_dim(x, k * per, per, 0), buf.data)
+      prefix = Buffer(data=buf.data, size=(k + 1) * jnp.int32(per))
+      state, metrics = learner.fit(state, prefix, Transitions(*rows), hp)
+      return state, dict(alpha=state.alpha, offset=state.offset, action_weights=state.action_weights,
+                         dictionary_size=metrics["dictionary_size"])
+
+    state0 = learner.init(jax.random.PRNGKey(0), hp)
+    return jax.lax.scan(body, state0, jnp.arange(config.iterations, dtype=jnp.int32))
+
+  start = time.perf_counter()
+  compiled = jax.jit(replay).lower(buffer, hparams).compile()
+  compiled_at = time.perf_counter()
+  final, per_iteration = jax.block_until_ready(compiled(buffer, hparams))
+  end = time.perf_counter()
+  return final, per_iteration, compiled_at - start, end - compiled_at
+
+
+def greedy_rollouts(env, env_params, learner, base_state, hparams: HParams, steps: int, alpha, offset, weights):
+  """Greedy rollouts of the policies Ψ_k = base dictionary with (α_k, b_k, W_k), one per k.
+
+  Args:
+    base_state: a KernelState (its dictionary holds every Ψ_k's entries as a prefix).
+    alpha, offset, weights: [K, C], [K], [K, C, A].
+
+  Returns:
+    dict of NumPy arrays: obs [K, J+1, d_s], action [K, J], reward [K, J].
+  """
+
+  def one(state, a, b, w):
+    state = state._replace(alpha=a, offset=b, action_weights=w)
+    logits = lambda obs: learner.preferences(state, hparams, obs)  # noqa: E731
+    traj, _ = rollout(env, env_params, logits, jax.random.PRNGKey(0), steps, greedy=True)
+    return jnp.concatenate([traj.obs[:1], traj.next_obs], axis=0), traj.action, traj.reward
+
+  fn = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
+  obs, action, reward = jax.device_get(fn(base_state, alpha, offset, weights))
+  return dict(obs=np.asarray(obs), action=np.asarray(action), reward=np.asarray(reward))
+
+
+def state_values(learner, learner_state, hparams: HParams, obs) -> np.ndarray:
+  """[N] V(s) = L_ηΨ(s, ·) (eq. 3.14) of the learned preferences at states obs [N, d_s]."""
+
+  def one(o):
+    return operators.scaled_log_sum_exp(learner.preferences(learner_state, hparams, o), hparams.eta)
+
+  return np.asarray(jax.jit(jax.vmap(one))(jnp.asarray(obs)))
+
+
+def rotation_degrees(test_reward, reward_scale: float) -> np.ndarray:
+  """The cap's rotation (°) at the end of a test rollout: Σ_t r_t = reward_scale·(φ_J − φ_0)."""
+  return np.degrees(np.asarray(test_reward, np.float64) / reward_scale)
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+def policy_dir(out: str, name: str) -> str:
+  return os.path.join(out, f"policy_{name}")
+
+
+def save_policy(out: str, variant: Variant, states, metrics: dict) -> str:
+  """Repetition 0's final TrainState and metrics as a dpp_jax.checkpoint (step T)."""
+  path = policy_dir(out, variant.name)
+  if os.path.isdir(path):
+    shutil.rmtree(path)  # this script's own output of an earlier run
+  hparams = select_run(variant.sweep.host_hparams, 0)
+  extra = dict(variant.extra, seed=int(variant.sweep.seeds[0]))
+  meta = run_meta(variant.env, variant.learner, variant.config, hparams, **extra)
+  with Checkpointer(path, max_to_keep=1) as ckpt:
+    ckpt.save(variant.config.iterations, select_run(states, 0), {k: v[0] for k, v in metrics.items()}, meta)
+  return path
+
+
+def restore_policy(directory: str) -> Policy:
+  """Rebuilds env, learner and hyperparameters from a saved policy's meta and restores it.
+
+  The meta is rebuilt from its parts with `run_meta` and must equal the saved one, so a
+  changed library default fails loudly (`CheckpointMismatchError`) instead of replaying
+  another policy.
+  """
+  ckpt = Checkpointer(directory, max_to_keep=None)
+  try:
+    meta = ckpt.read_meta()
+    extra = meta["extra"]
+    env = envs_mjx.make_env("bottle_cap", touch=extra["touch"])
+    params = env_params_for(env, extra["reward_scale"], extra["touch_scale"])
+    learner = kdpp(env.spec, **{k: v for k, v in meta["learner_config"].items() if k != "type"})
+    config = TrainConfig(**meta["train_config"])
+    hparams = HParams(**meta["hparams"])
+    trainer = make_trainer(env, learner, config, params)
+    target = abstract_state(trainer, jax.random.PRNGKey(0), hparams.as_arrays())
+    restored = ckpt.restore(target, run_meta(env, learner, config, hparams, **extra))
+  finally:
+    ckpt.close()
+  return Policy(env, params, learner, hparams.as_arrays(), restored.state.learner_state, restored)
+
+
+def greedy_rollout(policy: Policy, steps: int | None = None) -> dict:
+  """The greedy rollout of a restored policy: obs [J+1, d_s], action [J], reward [J],
+  rotation_deg [J+1] (the cap angle from the start, from the telescoping rewards)."""
+  steps = steps or policy.env.spec.horizon
+  s = policy.learner_state
+  traj = greedy_rollouts(policy.env, policy.env_params, policy.learner, s, policy.hparams, steps,
+                         s.alpha[None], s.offset[None], s.action_weights[None])
+  traj = {k: v[0] for k, v in traj.items()}
+  scale = float(policy.env_params.reward_scale)
+  traj["rotation_deg"] = np.concatenate([[0.0], np.degrees(np.cumsum(traj["reward"], dtype=np.float64) / scale)])
+  return traj
+
+
+# ----------------------------------------------------------------------------- summaries
+
+
+def mean_std(x) -> dict:
+  x = np.asarray(x, np.float64)
+  return dict(mean=x.mean(0).tolist(), std=x.std(0).tolist(), per_rep=x.tolist())
+
+
+def variant_row(variant: Variant, metrics: dict, compile_s: float, run_s: float, fit: dict) -> dict:
+  """The JSON row of one variant: settings, timings, curves [T] (mean, std, per rep)."""
+  cfg, spec = variant.config, variant.env.spec
+  rotation = rotation_degrees(metrics["test_reward"], variant.extra["reward_scale"])
+  success = np.radians(rotation) > spec.success_threshold
+  first = np.where(success.any(1), success.argmax(1) + 1, 0)
+  dict_size = metrics["dictionary_size"]
+  return dict(
+    variant=variant.name, touch=variant.extra["touch"], obs_size=spec.obs_size, num_actions=spec.num_actions,
+    reps=int(variant.sweep.size), seeds=variant.sweep.seeds.tolist(), iterations=cfg.iterations,
+    rollouts=cfg.rollouts, steps=cfg.steps, capacity=variant.learner.config.capacity,
+    learner_config=dataclasses.asdict(variant.learner.config),
+    hparams={k: float(np.asarray(v).reshape(-1)[0]) for k, v in variant.sweep.host_hparams._asdict().items()},
+    reward_scale=variant.extra["reward_scale"], touch_scale=variant.extra["touch_scale"],
+    compile_s=compile_s, run_s=run_s, seconds_per_iteration=run_s / cfg.iterations,
+    fit_replay=fit,
+    curves=dict(
+      test_reward=mean_std(metrics["test_reward"]),
+      rotation_deg=mean_std(rotation),
+      success=dict(rate=success.mean(0).tolist(), per_rep=success.tolist()),
+      dictionary_size=mean_std(dict_size),
+      dictionary_added=mean_std(metrics["dictionary_added"]),
+      explore_reward=mean_std(metrics["explore_reward"]),
+      bellman_error=mean_std(metrics["bellman_error"]),
+    ),
+    final_rotation_deg=dict(mean=float(rotation[:, -1].mean()), std=float(rotation[:, -1].std()),
+                            per_rep=rotation[:, -1].tolist()),
+    best_rotation_deg=dict(mean=float(rotation.max(1).mean()), per_rep=rotation.max(1).tolist()),
+    success_ever_rate=float(success.any(1).mean()), success_final_rate=float(success[:, -1].mean()),
+    first_success=first.tolist(),
+    dictionary_final=dict(mean=float(dict_size[:, -1].mean()), std=float(dict_size[:, -1].std())),
+    dictionary_full=bool(np.asarray(metrics["dictionary_full"]).any()),
+    dictionary_non_decreasing=bool(np.all(np.diff(dict_size, axis=1) >= 0)),
+    nan=bool(np.asarray(metrics["nan"]).any()),
+  )
+
+
+def fit_summary(metrics: dict, per_iteration: dict, compile_s: float, run_s: float) -> dict:
+  sizes = np.asarray(per_iteration["dictionary_size"])
+  return dict(compile_s=compile_s, run_s=run_s, seconds_per_iteration=run_s / sizes.size,
+              dictionary_size=sizes.tolist(),
+              matches_run_dictionary=bool(np.array_equal(sizes, metrics["dictionary_size"][0])))
+
+
+def print_table(rows: list[dict]) -> None:
+  print(f"\n{'variant':>8} {'iter':>4} {'rotation ° mean ± std':>22} {'success':>7} {'dictionary':>17}")
+  for row in rows:
+    c = row["curves"]
+    for k in range(row["iterations"]):
+      rot, dic = c["rotation_deg"], c["dictionary_size"]
+      print(f"{row['variant']:>8} {k + 1:>4} {rot['mean'][k]:>11.1f} ± {rot['std'][k]:<8.1f} "
+            f"{c['success']['rate'][k]:>7.2f} {dic['mean'][k]:>9.1f} ± {dic['std'][k]:<6.1f}")
+  print(f"\n{'variant':>8} {'reps':>4} {'final °':>14} {'ever':>5} {'dict T':>8} {'compile s':>9} {'run s':>8} "
+        f"{'s/iter':>7} {'fit s':>6}   (thesis: 120° within 10 its, dict 2493.8, 62.8 s)")
+  for row in rows:
+    f = row["final_rotation_deg"]
+    print(f"{row['variant']:>8} {row['reps']:>4} {f['mean']:>6.1f} ± {f['std']:<5.1f} {row['success_ever_rate']:>5.2f} "
+          f"{row['dictionary_final']['mean']:>8.1f} {row['compile_s']:>9.1f} {row['run_s']:>8.1f} "
+          f"{row['seconds_per_iteration']:>7.2f} {row['fit_replay']['run_s']:>6.2f}")
+
+
+# ----------------------------------------------------------------------------- figures
+
+
+def _plt():
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  return plt
+
+
+def plot_curves(path: str, rows: list[dict], curve: str, ylabel: str, title: str, hline=None, hlabel=None):
+  """Fig. 5.10-style: mean ± std over repetitions per iteration, one line per variant."""
+  plt = _plt()
+  fig, ax = plt.subplots(figsize=(5.4, 3.6))
+  for row in rows:
+    c = row["curves"][curve]
+    mean, std = np.asarray(c["mean"]), np.asarray(c["std"])
+    its = np.arange(1, mean.size + 1)
+    ax.errorbar(its, mean, yerr=std, marker="o", capsize=3,
+                label=f"{row['variant']} ({row['obs_size']}-D, {row['reps']} reps)")
+  if hline is not None:
+    ax.axhline(hline, color="k", ls="--", lw=1, label=hlabel)
+  ax.set(xlabel="iteration", ylabel=ylabel, title=title)
+  ax.legend(fontsize=8)
+  fig.tight_layout()
+  fig.savefig(path, dpi=110)
+  plt.close(fig)
+  return path
+
+
+def tsne_embedding(points: np.ndarray, seed: int) -> np.ndarray:
+  """[N, 2] t-SNE (scikit-learn, PCA start) of points [N, d] (van der Maaten & Hinton 2008)."""
+  from sklearn.manifold import TSNE
+
+  perplexity = float(min(30.0, max(2.0, (points.shape[0] - 1) / 3.0)))
+  tsne = TSNE(n_components=2, perplexity=perplexity, init="pca", random_state=seed)
+  return tsne.fit_transform(np.asarray(points, np.float64))
+
+
+def tsne_points(variant: Variant, buffer_obs: np.ndarray, paths: np.ndarray, count: int, seed: int):
+  """The states to embed: a random subset of the learning samples (with their iteration)
+  plus every state of the test rollouts [K, J+1, d_s]. Returns (points, iteration, is_path)."""
+  per = variant.config.samples_per_iteration
+  rng = np.random.default_rng(seed)
+  n = buffer_obs.shape[0]
+  take = np.sort(rng.choice(n, size=min(max(count - paths.shape[0] * paths.shape[1], 0), n), replace=False))
+  path_points = paths.reshape(-1, paths.shape[-1])
+  points = np.concatenate([buffer_obs[take], path_points])
+  iteration = np.concatenate([take // per + 1, np.repeat(np.arange(1, paths.shape[0] + 1), paths.shape[1])])
+  is_path = np.concatenate([np.zeros(take.size, bool), np.ones(path_points.shape[0], bool)])
+  return points, iteration, is_path
+
+
+def plot_tsne(path: str, xy: np.ndarray, value: np.ndarray, iteration: np.ndarray, is_path: np.ndarray,
+              path_len: int, arrows: tuple, title: str) -> str:
+  """Fig. 5.11: the embedded states coloured by V, test rollouts of `arrows` as arrows."""
+  plt = _plt()
+  fig, axes = plt.subplots(1, 2, figsize=(11, 4.6))
+  sc = axes[0].scatter(xy[:, 0], xy[:, 1], c=value, s=6, cmap="coolwarm")
+  fig.colorbar(sc, ax=axes[0], label="V = L_ηΨ (final Ψ)")
+  sc2 = axes[1].scatter(xy[:, 0], xy[:, 1], c=iteration, s=6, cmap="viridis")
+  fig.colorbar(sc2, ax=axes[1], label="iteration of the sample")
+  paths = xy[is_path].reshape(-1, path_len, 2)
+  for k in arrows:
+    if k > paths.shape[0]:
+      continue
+    p = paths[k - 1]
+    for ax in axes:
+      ax.quiver(p[:-1, 0], p[:-1, 1], np.diff(p[:, 0]), np.diff(p[:, 1]), angles="xy", scale_units="xy",
+                scale=1, color="0.35", width=0.003, alpha=0.8)
+      ax.annotate(f"it {k}", p[0], fontsize=7, color="0.2")
+  axes[0].set_title("coloured by the learned value", fontsize=9)
+  axes[1].set_title("coloured by iteration (grey arrows: greedy test rollouts)", fontsize=9)
+  for ax in axes:
+    ax.set_xticks([])
+    ax.set_yticks([])
+  fig.suptitle(title, fontsize=10)
+  fig.tight_layout()
+  fig.savefig(path, dpi=110)
+  plt.close(fig)
+  return path
+
+
+def tsne_study(out: str, variant: Variant, states, metrics: dict, replay: dict, args) -> dict:
+  """Fig. 5.11 for repetition 0 of `variant`: embed, colour by V, draw test rollouts."""
+  state0 = select_run(states, 0)
+  hparams = jax.tree.map(jnp.asarray, select_run(variant.sweep.hparams, 0))
+  final = state0.learner_state
+  paths = greedy_rollouts(variant.env, variant.env_params, variant.learner, final, hparams, variant.config.steps,
+                          replay["alpha"], replay["offset"], replay["action_weights"])
+  buffer_obs = np.asarray(state0.buffer.data.obs)[: int(state0.buffer.size)]
+  points, iteration, is_path = tsne_points(variant, buffer_obs, paths["obs"], args.tsne_points, args.seed_offset)
+  value = state_values(variant.learner, final, hparams, points)
+  scaled = points / np.asarray(variant.env.spec.obs_scale)[None, :]  # the kernel's units
+  start = time.perf_counter()
+  xy = tsne_embedding(scaled, args.seed_offset)
+  tsne_s = time.perf_counter() - start
+  figure = plot_tsne(os.path.join(out, "fig5_11_tsne.png"), xy, value, iteration, is_path, paths["obs"].shape[1],
+                     ARROW_ITERATIONS, f"t-SNE of the {variant.env.spec.obs_size}-D states of repetition 0 "
+                     f"({variant.name}): {int((~is_path).sum())} learning samples + {paths['obs'].shape[0]} test rollouts")
+  replay_rotation = rotation_degrees(paths["reward"].sum(1), variant.extra["reward_scale"])
+  run_rotation = rotation_degrees(metrics["test_reward"][0], variant.extra["reward_scale"])
+  final_path = np.degrees(np.cumsum(paths["reward"][-1], dtype=np.float64) / variant.extra["reward_scale"])
+  return dict(
+    figure=figure, variant=variant.name, points=int(points.shape[0]), samples=int((~is_path).sum()), tsne_s=tsne_s,
+    value_range=[float(value.min()), float(value.max())],
+    replay_test_rotation_deg=replay_rotation.tolist(), run_test_rotation_deg=run_rotation.tolist(),
+    replay_matches_run_deg=float(np.max(np.abs(replay_rotation - run_rotation))),
+    final_policy=dict(action=paths["action"][-1].tolist(), rotation_deg=final_path.tolist(),
+                      max_rotation_deg=float(final_path.max()),
+                      first_step_120=int(np.argmax(final_path >= 120.0)) + 1 if (final_path >= 120.0).any() else None),
+  )
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def parse_args(argv=None):
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--small", action="store_true", help="CPU/CI size: 2 reps, 2 iterations, 2 rollouts × 8 steps")
+  p.add_argument("--reps", type=int, default=None, help="repetitions per variant (5)")
+  p.add_argument("--iterations", type=int, default=None, help="T (10)")
+  p.add_argument("--rollouts", type=int, default=None, help="I (10)")
+  p.add_argument("--steps", type=int, default=None, help="J (50)")
+  p.add_argument("--capacity", type=int, default=None, help="dictionary capacity (default T·I·J: never full)")
+  p.add_argument("--variants", default="touch,notouch", help="comma list of touch, notouch")
+  p.add_argument("--tsne-points", type=int, default=None, help="states in the t-SNE map (2000; 0 skips it)")
+  p.add_argument("--seed-offset", type=int, default=0, help="seeds are seed_offset + range(reps)")
+  p.add_argument("--eta", type=float, default=None, help="η (thesis 0.01)")
+  p.add_argument("--eta-explore", type=float, default=None, help="η_explore (0.01)")
+  p.add_argument("--sigma", type=float, default=None, help="σ (0.1)")
+  p.add_argument("--tol", type=float, default=None, help="ALD TOL (0.05, the n >= 20 row of §5.2.1)")
+  p.add_argument("--state-bandwidth", type=float, default=None, help="ρ_s (1)")
+  p.add_argument("--reward-scale", type=float, default=1.0, help="r = scale·Δφ (rad); scaling r by c ≡ η·c")
+  p.add_argument("--touch-scale", type=float, default=1.0, help="T = tanh(f / scale), f in N")
+  p.add_argument("--no-policies", action="store_true", help="do not save the policy checkpoints")
+  p.add_argument("--out", default="docs/results/hand")
+  args = p.parse_args(argv)
+  for name, value in (SMALL if args.small else DEFAULTS).items():
+    if getattr(args, name) is None:
+      setattr(args, name, value)
+  args.variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+  unknown = [v for v in args.variants if v not in VARIANTS]
+  if unknown or not args.variants:
+    p.error(f"--variants must be a comma list of {', '.join(VARIANTS)}, got {unknown or args.variants}")
+  return args
+
+
+def run_variant(args, name: str) -> tuple[Variant, Any, dict, dict]:
+  """Builds, runs (timed) and replays one variant; saves its rep-0 policy."""
+  variant = build_variant(name, args)
+  print(f"[{name}] {variant.env.spec.obs_size}-D state, {variant.env.spec.num_actions} actions, "
+        f"{args.reps} reps × {args.iterations} iterations × {args.rollouts}×{args.steps} samples, "
+        f"capacity {variant.learner.config.capacity}", flush=True)
+  states, metrics, compile_s, run_s = timed_sweep(variant)
+  print(f"[{name}] compiled in {compile_s:.1f} s, ran in {run_s:.1f} s ({run_s / args.iterations:.2f} s/iteration)",
+        flush=True)
+  state0 = select_run(states, 0)
+  hparams0 = jax.tree.map(jnp.asarray, select_run(variant.sweep.hparams, 0))
+  _, replay, fit_compile, fit_run = replay_fits(variant.learner, state0.buffer, hparams0, variant.config)
+  fit = fit_summary(metrics, replay, fit_compile, fit_run)
+  print(f"[{name}] rep 0's {args.iterations} fits alone: {fit_run:.2f} s (compile {fit_compile:.1f} s)", flush=True)
+  row = variant_row(variant, metrics, compile_s, run_s, fit)
+  if not args.no_policies:
+    row["policy_dir"] = save_policy(args.out, variant, states, metrics)
+  return variant, states, metrics, dict(row=row, replay=replay)
+
+
+def main(argv=None) -> dict:
+  args = parse_args(argv)
+  os.makedirs(args.out, exist_ok=True)
+  print(f"device {device_name()}, jax {jax.__version__}, load {os.getloadavg()[0]:.1f}", flush=True)
+  start = time.perf_counter()
+  rows, tsne = [], None
+  for name in args.variants:
+    variant, states, metrics, result = run_variant(args, name)
+    rows.append(result["row"])
+    tsne_wanted = args.tsne_points > 0 and tsne is None and (name == "touch" or "touch" not in args.variants)
+    if tsne_wanted:
+      tsne = tsne_study(args.out, variant, states, metrics, result["replay"], args)
+      print(f"[{name}] t-SNE of {tsne['points']} states in {tsne['tsne_s']:.1f} s", flush=True)
+  figures = [
+    plot_curves(os.path.join(args.out, "fig5_10_learning.png"), rows, "rotation_deg",
+                "cap rotation of the greedy test (°)", "KDPP, bottle cap: test rollout per iteration",
+                hline=120.0, hlabel="stop: 120°"),
+    plot_curves(os.path.join(args.out, "fig5_10_dictionary.png"), rows, "dictionary_size",
+                "dictionary size", "KDPP dictionary per iteration",
+                hline=THESIS["dictionary_size_final"], hlabel="thesis 2493.8 at iteration 10"),
+  ]
+  summary = dict(device=device_name(), jax=jax.__version__, load_end=os.getloadavg()[0], small=args.small,
+                 wall_s=time.perf_counter() - start, thesis=THESIS, rows=rows, tsne=tsne,
+                 figures=figures + ([tsne["figure"]] if tsne else []))
+  write_json(os.path.join(args.out, "cap_study.json"), summary)
+  print_table(rows)
+  print(f"\nwrote {os.path.join(args.out, 'cap_study.json')} and {', '.join(summary['figures'])} "
+        f"({summary['wall_s']:.0f} s)")
+  return summary
+
+
+if __name__ == "__main__":
+  main()
