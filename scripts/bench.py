@@ -74,8 +74,11 @@ def bench_preferences(num_states: int, capacity: int, dof: int, repeats: int = 5
   table = jnp.asarray(envs_mjx.Reacher(dof, kinematics="analytic").spec.action_table, jnp.float32)
   a = table.shape[0]
   k1, k2, k3, k4 = jax.random.split(key, 4)
-  states = jax.random.normal(k1, (num_states, dof))
   d_s = jax.random.normal(k2, (capacity, dof))
+  # States near the entries (as visited states are near the dictionary), so the kernel
+  # values are not all underflowed to 0 at n = 40 and the max |diff| means something.
+  near = jax.random.randint(k1, (num_states,), 0, capacity)
+  states = d_s[near] + 0.1 * jax.random.normal(jax.random.fold_in(k1, 1), (num_states, dof))
   d_a = table[jax.random.randint(k3, (capacity,), 0, a)]
   alpha = jax.random.normal(k4, (capacity,))
 
@@ -110,9 +113,11 @@ def bench_preferences(num_states: int, capacity: int, dof: int, repeats: int = 5
       jax.block_until_ready(fn(states))
       times.append(time.perf_counter() - t0)
     out[name] = float(np.median(times))
-  err = float(jnp.max(jnp.abs(factorised(states) - naive(states))))
+  ref = factorised(states)
+  err = float(jnp.max(jnp.abs(ref - naive(states))))
+  scale = float(jnp.max(jnp.abs(ref)))
   return dict(num_states=num_states, capacity=capacity, dof=dof, actions=a, **{f"{k}_s": v for k, v in out.items()},
-              speedup=out["naive"] / out["factorised"], max_abs_diff=err)
+              speedup=out["naive"] / out["factorised"], max_abs_diff=err, max_abs_value=scale)
 
 
 def main(argv=None):
@@ -125,13 +130,14 @@ def main(argv=None):
   p.add_argument("--pref-states", type=int, default=10000)
   p.add_argument("--pref-capacity", default="1024,4096")
   p.add_argument("--json", help="write the tables here")
+  p.add_argument("--pref-dofs", default="5,40", help="n of the Ψ comparison")
   args = p.parse_args(argv)
   device = device_name()
   print(f"device: {device}; jax {jax.__version__}")
   rows = []
   header = f"{'dof':>4} {'B':>4} {'T':>3} {'C':>5} {'compile s':>10} {'run s':>9} {'s/iter':>8} {'samples/s':>11} {'dict':>7} {'full':>4} {'succ':>5}"
   print(header, flush=True)
-  for dof in map(int, args.dofs.split(",")):
+  for dof in [int(d) for d in args.dofs.split(",") if d]:  # --dofs '' skips the training rows
     for batch in map(int, args.batch.split(",")):
       r = bench_train(dof, batch, args.iterations, args.kinematics, args.capacity)
       rows.append(r)
@@ -139,12 +145,12 @@ def main(argv=None):
             f"{r['s_per_iteration']:>8.3f} {r['samples_per_s']:>11.0f} {r['dict_size_mean']:>7.1f} {r['dict_full']:>4} {r['success_ever']:>5.2f}", flush=True)
   prefs = []
   print(f"\nPsi(s, all actions), {args.pref_states} states: factorised vs naive")
-  print(f"{'dof':>4} {'A':>4} {'C':>5} {'factorised s':>13} {'naive s':>9} {'speed-up':>9} {'max|diff|':>10}")
+  print(f"{'dof':>4} {'A':>4} {'C':>5} {'factorised s':>13} {'naive s':>9} {'speed-up':>9} {'max|diff|':>10} {'max|Ψ|':>9}")
   for cap in map(int, args.pref_capacity.split(",")):
-    for dof in (5, 40):
+    for dof in map(int, args.pref_dofs.split(",")):
       r = bench_preferences(args.pref_states, cap, dof)
       prefs.append(r)
-      print(f"{dof:>4} {r['actions']:>4} {cap:>5} {r['factorised_s']:>13.5f} {r['naive_s']:>9.5f} {r['speedup']:>9.1f} {r['max_abs_diff']:>10.2e}", flush=True)
+      print(f"{dof:>4} {r['actions']:>4} {cap:>5} {r['factorised_s']:>13.5f} {r['naive_s']:>9.5f} {r['speedup']:>9.1f} {r['max_abs_diff']:>10.2e} {r['max_abs_value']:>9.2e}", flush=True)
   if args.json:
     with open(args.json, "w") as f:
       json.dump(dict(device=device, jax=jax.__version__, train=rows, preferences=prefs), f, indent=2)

@@ -87,6 +87,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import math
 import os
 import platform
@@ -178,9 +179,39 @@ def env_params_for(env, reward_scale: float, touch_scale: float):
   return params._replace(reward_scale=jnp.asarray(reward_scale, dtype), touch_scale=jnp.asarray(touch_scale, dtype))
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _step(env, params, state, action):
+  return env.step(params, state, action)
+
+
+@dataclasses.dataclass(frozen=True)
+class StepOnce:
+  """`env` with its `step` under one `jax.jit`: the same computation, but a program with
+  several rollouts (exploration, greedy test, the t-SNE rollouts) traces MJX's step once
+  instead of once per rollout (~10 s of tracing each on this CPU); XLA inlines the call."""
+
+  env: Any
+
+  @property
+  def spec(self):
+    return self.env.spec
+
+  def default_params(self):
+    return self.env.default_params()
+
+  def reset(self, params, key):
+    return self.env.reset(params, key)
+
+  def step(self, params, state, action):
+    return _step(self.env, params, state, action)
+
+  def observe(self, params, state):
+    return self.env.observe(params, state)
+
+
 def build_variant(name: str, args) -> Variant:
   """Env, learner, `TrainConfig`, trainer and the seeds' sweep of one variant."""
-  env = envs_mjx.make_env("bottle_cap", touch=VARIANTS[name])
+  env = StepOnce(envs_mjx.make_env("bottle_cap", touch=VARIANTS[name]))
   config = TrainConfig(iterations=args.iterations, rollouts=args.rollouts, steps=args.steps)
   learner = kdpp(env.spec, **learner_settings(args, config))
   params = env_params_for(env, args.reward_scale, args.touch_scale)
@@ -192,34 +223,78 @@ def build_variant(name: str, args) -> Variant:
 # ----------------------------------------------------------------------------- running
 
 
-def timed_sweep(variant: Variant):
-  """ONE ``jax.jit(jax.vmap(train))`` call over the repetitions, compiled ahead of time.
+class Program(NamedTuple):
+  """An ahead-of-time compiled program and its cost in seconds."""
+
+  executable: Any
+  lower_s: float  # tracing + lowering (Python: holds the GIL)
+  xla_s: float  # XLA compilation (releases the GIL)
+
+  @property
+  def compile_s(self) -> float:
+    return self.lower_s + self.xla_s
+
+
+def _timed_compile(lowered):
+  start = time.perf_counter()
+  executable = lowered.compile()
+  return executable, time.perf_counter() - start
+
+
+def compile_programs(lowerings: dict) -> dict:
+  """name -> `Program` for name -> (a function returning a `jax.stages.Lowered`).
+
+  One after the other (compiling on a second thread while the next one lowers gained
+  nothing: tracing then ran twice as slow). Nothing runs until all are built.
+  """
+  programs = {}
+  for name, lower in lowerings.items():
+    start = time.perf_counter()
+    lowered = lower()
+    lower_s = time.perf_counter() - start
+    executable, xla_s = _timed_compile(lowered)
+    programs[name] = Program(executable, lower_s, xla_s)
+    print(f"[{name}] traced + lowered in {lower_s:.1f} s, XLA compiled in {xla_s:.1f} s", flush=True)
+  return programs
+
+
+def abstract_run(variant: Variant):
+  """(abstract TrainState of one run, rep 0's hyperparameters) for lowering."""
+  hparams = select_run(variant.sweep.hparams, 0)
+  return jax.eval_shape(variant.trainer.init, variant.sweep.keys[0], hparams), hparams
+
+
+def lower_sweep(variant: Variant):
+  """The study's program: ``jax.jit(jax.vmap(train))`` over the variant's seeds."""
+  sweep = variant.sweep
+  return jax.jit(jax.vmap(variant.trainer.train)).lower(sweep.keys, sweep.hparams)
+
+
+def run_sweep_program(program: Program, variant: Variant):
+  """ONE call of the compiled vmapped program over the repetitions.
 
   Returns:
-    (states [R, ...], host metrics name -> [R, T], compile seconds, run seconds).
+    (states [R, ...], host metrics name -> [R, T], run seconds).
   """
-  sweep = variant.sweep
   start = time.perf_counter()
-  compiled = jax.jit(jax.vmap(variant.trainer.train)).lower(sweep.keys, sweep.hparams).compile()
-  compiled_at = time.perf_counter()
-  states, metrics = jax.block_until_ready(compiled(sweep.keys, sweep.hparams))
-  end = time.perf_counter()
-  metrics = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
-  return states, metrics, compiled_at - start, end - compiled_at
+  states, metrics = jax.block_until_ready(program.executable(variant.sweep.keys, variant.sweep.hparams))
+  run_s = time.perf_counter() - start
+  return states, {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}, run_s
 
 
-def replay_fits(learner, buffer: Buffer, hparams: HParams, config: TrainConfig):
-  """The T fits of one run, replayed on its final sample buffer (no simulation).
+def make_replay_fits(learner, config: TrainConfig):
+  """`replay(buffer, hparams)`: the T fits of one run, replayed on its final sample buffer.
 
   Iteration k of `dpp_jax.train` fits on the buffer's first (k+1)·I·J rows with rows
   [k·I·J, (k+1)·I·J) as the new batch; the later rows are masked by `Buffer.size`, so the
-  replay repeats the run's fits (up to float rounding of the vmapped program). Each
-  iteration's Ψ_k is kept as (α_k, b_k, action weights W_k [C, A]) on the final
-  dictionary, which holds iteration k's as its prefix (the ALD dictionary only appends).
+  replay repeats the run's fits without the simulation (up to the float rounding of the
+  vmapped program). Each iteration's Ψ_k is kept as (α_k, b_k, action weights W_k) on the
+  final dictionary, which holds iteration k's as its prefix (the ALD dictionary only
+  appends, §5.1.3).
 
   Returns:
-    (final learner state, per-iteration dict: alpha [T, C], offset [T],
-    action_weights [T, C, A], dictionary_size [T], compile seconds, run seconds).
+    replay(buffer, hparams) -> (final learner state, dict alpha [T, C], offset [T],
+    action_weights [T, C, A], dictionary_size [T]).
   """
   per = config.samples_per_iteration
 
@@ -234,33 +309,49 @@ def replay_fits(learner, buffer: Buffer, hparams: HParams, config: TrainConfig):
     state0 = learner.init(jax.random.PRNGKey(0), hp)
     return jax.lax.scan(body, state0, jnp.arange(config.iterations, dtype=jnp.int32))
 
-  start = time.perf_counter()
-  compiled = jax.jit(replay).lower(buffer, hparams).compile()
-  compiled_at = time.perf_counter()
-  final, per_iteration = jax.block_until_ready(compiled(buffer, hparams))
-  end = time.perf_counter()
-  return final, per_iteration, compiled_at - start, end - compiled_at
+  return replay
 
 
-def greedy_rollouts(env, env_params, learner, base_state, hparams: HParams, steps: int, alpha, offset, weights):
-  """Greedy rollouts of the policies Ψ_k = base dictionary with (α_k, b_k, W_k), one per k.
+def lower_replay(variant: Variant):
+  state, hparams = abstract_run(variant)
+  return jax.jit(make_replay_fits(variant.learner, variant.config)).lower(state.buffer, hparams)
 
-  Args:
-    base_state: a KernelState (its dictionary holds every Ψ_k's entries as a prefix).
+
+def make_policy_rollouts(env, env_params, learner, steps: int):
+  """`rollouts(base_state, hparams, alpha, offset, weights)`: greedy rollouts of the
+  policies Ψ_k = base dictionary with (α_k, b_k, W_k), one per k (vmapped).
+
+  Args (of the returned function):
+    base_state: a KernelState whose dictionary holds every Ψ_k's entries as a prefix.
     alpha, offset, weights: [K, C], [K], [K, C, A].
 
-  Returns:
-    dict of NumPy arrays: obs [K, J+1, d_s], action [K, J], reward [K, J].
+  Returns (of the returned function):
+    obs [K, J+1, d_s], action [K, J], reward [K, J].
   """
 
-  def one(state, a, b, w):
+  def one(state, hparams, a, b, w):
     state = state._replace(alpha=a, offset=b, action_weights=w)
     logits = lambda obs: learner.preferences(state, hparams, obs)  # noqa: E731
     traj, _ = rollout(env, env_params, logits, jax.random.PRNGKey(0), steps, greedy=True)
     return jnp.concatenate([traj.obs[:1], traj.next_obs], axis=0), traj.action, traj.reward
 
-  fn = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
-  obs, action, reward = jax.device_get(fn(base_state, alpha, offset, weights))
+  return jax.vmap(one, in_axes=(None, None, 0, 0, 0))
+
+
+def lower_policy_rollouts(variant: Variant):
+  state, hparams = abstract_run(variant)
+  ls = state.learner_state
+  iterations = variant.config.iterations
+
+  def stacked(x):
+    return jax.ShapeDtypeStruct((iterations,) + x.shape, x.dtype)
+
+  fn = make_policy_rollouts(variant.env, variant.env_params, variant.learner, variant.config.steps)
+  return jax.jit(fn).lower(ls, hparams, stacked(ls.alpha), stacked(ls.offset), stacked(ls.action_weights))
+
+
+def as_numpy(traj) -> dict:
+  obs, action, reward = jax.device_get(traj)
   return dict(obs=np.asarray(obs), action=np.asarray(action), reward=np.asarray(reward))
 
 
@@ -327,12 +418,17 @@ def greedy_rollout(policy: Policy, steps: int | None = None) -> dict:
   rotation_deg [J+1] (the cap angle from the start, from the telescoping rewards)."""
   steps = steps or policy.env.spec.horizon
   s = policy.learner_state
-  traj = greedy_rollouts(policy.env, policy.env_params, policy.learner, s, policy.hparams, steps,
-                         s.alpha[None], s.offset[None], s.action_weights[None])
+  fn = jax.jit(make_policy_rollouts(policy.env, policy.env_params, policy.learner, steps))
+  traj = as_numpy(fn(s, policy.hparams, s.alpha[None], s.offset[None], s.action_weights[None]))
   traj = {k: v[0] for k, v in traj.items()}
-  scale = float(policy.env_params.reward_scale)
-  traj["rotation_deg"] = np.concatenate([[0.0], np.degrees(np.cumsum(traj["reward"], dtype=np.float64) / scale)])
+  traj["rotation_deg"] = cumulative_rotation(traj["reward"], float(policy.env_params.reward_scale))
   return traj
+
+
+def cumulative_rotation(reward, reward_scale: float) -> np.ndarray:
+  """[..., J+1] the cap angle φ_t − φ_0 (°) along a rollout from its rewards [..., J]."""
+  phi = np.degrees(np.cumsum(np.asarray(reward, np.float64), axis=-1) / reward_scale)
+  return np.concatenate([np.zeros(phi.shape[:-1] + (1,)), phi], axis=-1)
 
 
 # ----------------------------------------------------------------------------- summaries
@@ -343,7 +439,7 @@ def mean_std(x) -> dict:
   return dict(mean=x.mean(0).tolist(), std=x.std(0).tolist(), per_rep=x.tolist())
 
 
-def variant_row(variant: Variant, metrics: dict, compile_s: float, run_s: float, fit: dict) -> dict:
+def variant_row(variant: Variant, metrics: dict, program: Program, run_s: float, fit: dict) -> dict:
   """The JSON row of one variant: settings, timings, curves [T] (mean, std, per rep)."""
   cfg, spec = variant.config, variant.env.spec
   rotation = rotation_degrees(metrics["test_reward"], variant.extra["reward_scale"])
@@ -357,7 +453,8 @@ def variant_row(variant: Variant, metrics: dict, compile_s: float, run_s: float,
     learner_config=dataclasses.asdict(variant.learner.config),
     hparams={k: float(np.asarray(v).reshape(-1)[0]) for k, v in variant.sweep.host_hparams._asdict().items()},
     reward_scale=variant.extra["reward_scale"], touch_scale=variant.extra["touch_scale"],
-    compile_s=compile_s, run_s=run_s, seconds_per_iteration=run_s / cfg.iterations,
+    compile_s=program.compile_s, lower_s=program.lower_s, xla_compile_s=program.xla_s, run_s=run_s,
+    seconds_per_iteration=run_s / cfg.iterations,
     fit_replay=fit,
     curves=dict(
       test_reward=mean_std(metrics["test_reward"]),
@@ -380,9 +477,10 @@ def variant_row(variant: Variant, metrics: dict, compile_s: float, run_s: float,
   )
 
 
-def fit_summary(metrics: dict, per_iteration: dict, compile_s: float, run_s: float) -> dict:
-  sizes = np.asarray(per_iteration["dictionary_size"])
-  return dict(compile_s=compile_s, run_s=run_s, seconds_per_iteration=run_s / sizes.size,
+def fit_summary(metrics: dict, replay: dict, program: Program, run_s: float) -> dict:
+  """The replayed fits of rep 0: seconds and whether they grew the run's dictionary."""
+  sizes = np.asarray(replay["dictionary_size"])
+  return dict(compile_s=program.compile_s, run_s=run_s, seconds_per_iteration=run_s / sizes.size,
               dictionary_size=sizes.tolist(),
               matches_run_dictionary=bool(np.array_equal(sizes, metrics["dictionary_size"][0])))
 
@@ -489,13 +587,14 @@ def plot_tsne(path: str, xy: np.ndarray, value: np.ndarray, iteration: np.ndarra
   return path
 
 
-def tsne_study(out: str, variant: Variant, states, metrics: dict, replay: dict, args) -> dict:
+def tsne_study(out: str, variant: Variant, program: Program, states, metrics: dict, replay: dict, args) -> dict:
   """Fig. 5.11 for repetition 0 of `variant`: embed, colour by V, draw test rollouts."""
   state0 = select_run(states, 0)
-  hparams = jax.tree.map(jnp.asarray, select_run(variant.sweep.hparams, 0))
+  hparams = select_run(variant.sweep.hparams, 0)
   final = state0.learner_state
-  paths = greedy_rollouts(variant.env, variant.env_params, variant.learner, final, hparams, variant.config.steps,
-                          replay["alpha"], replay["offset"], replay["action_weights"])
+  start = time.perf_counter()
+  paths = as_numpy(program.executable(final, hparams, replay["alpha"], replay["offset"], replay["action_weights"]))
+  rollouts_s = time.perf_counter() - start
   buffer_obs = np.asarray(state0.buffer.data.obs)[: int(state0.buffer.size)]
   points, iteration, is_path = tsne_points(variant, buffer_obs, paths["obs"], args.tsne_points, args.seed_offset)
   value = state_values(variant.learner, final, hparams, points)
@@ -503,20 +602,24 @@ def tsne_study(out: str, variant: Variant, states, metrics: dict, replay: dict, 
   start = time.perf_counter()
   xy = tsne_embedding(scaled, args.seed_offset)
   tsne_s = time.perf_counter() - start
+  title = (f"t-SNE of the {variant.env.spec.obs_size}-D states of repetition 0 ({variant.name}): "
+           f"{int((~is_path).sum())} learning samples + {paths['obs'].shape[0]} test rollouts")
   figure = plot_tsne(os.path.join(out, "fig5_11_tsne.png"), xy, value, iteration, is_path, paths["obs"].shape[1],
-                     ARROW_ITERATIONS, f"t-SNE of the {variant.env.spec.obs_size}-D states of repetition 0 "
-                     f"({variant.name}): {int((~is_path).sum())} learning samples + {paths['obs'].shape[0]} test rollouts")
-  replay_rotation = rotation_degrees(paths["reward"].sum(1), variant.extra["reward_scale"])
-  run_rotation = rotation_degrees(metrics["test_reward"][0], variant.extra["reward_scale"])
-  final_path = np.degrees(np.cumsum(paths["reward"][-1], dtype=np.float64) / variant.extra["reward_scale"])
+                     ARROW_ITERATIONS, title)
+  scale = variant.extra["reward_scale"]
+  replay_rotation = rotation_degrees(paths["reward"].sum(1), scale)
+  run_rotation = rotation_degrees(metrics["test_reward"][0], scale)
+  final_path = cumulative_rotation(paths["reward"][-1], scale)
+  reached = np.flatnonzero(final_path >= np.degrees(variant.env.spec.success_threshold))
   return dict(
-    figure=figure, variant=variant.name, points=int(points.shape[0]), samples=int((~is_path).sum()), tsne_s=tsne_s,
+    figure=figure, variant=variant.name, points=int(points.shape[0]), samples=int((~is_path).sum()),
+    rollouts_compile_s=program.compile_s, rollouts_s=rollouts_s, tsne_s=tsne_s,
     value_range=[float(value.min()), float(value.max())],
     replay_test_rotation_deg=replay_rotation.tolist(), run_test_rotation_deg=run_rotation.tolist(),
-    replay_matches_run_deg=float(np.max(np.abs(replay_rotation - run_rotation))),
+    replay_minus_run_max_abs_deg=float(np.max(np.abs(replay_rotation - run_rotation))),
     final_policy=dict(action=paths["action"][-1].tolist(), rotation_deg=final_path.tolist(),
                       max_rotation_deg=float(final_path.max()),
-                      first_step_120=int(np.argmax(final_path >= 120.0)) + 1 if (final_path >= 120.0).any() else None),
+                      step_reaching_120=int(reached[0]) if reached.size else None),
   )
 
 
@@ -554,24 +657,37 @@ def parse_args(argv=None):
   return args
 
 
-def run_variant(args, name: str) -> tuple[Variant, Any, dict, dict]:
-  """Builds, runs (timed) and replays one variant; saves its rep-0 policy."""
-  variant = build_variant(name, args)
-  print(f"[{name}] {variant.env.spec.obs_size}-D state, {variant.env.spec.num_actions} actions, "
-        f"{args.reps} reps × {args.iterations} iterations × {args.rollouts}×{args.steps} samples, "
-        f"capacity {variant.learner.config.capacity}", flush=True)
-  states, metrics, compile_s, run_s = timed_sweep(variant)
-  print(f"[{name}] compiled in {compile_s:.1f} s, ran in {run_s:.1f} s ({run_s / args.iterations:.2f} s/iteration)",
+def build_programs(variants: list, tsne_variant) -> dict:
+  """Every program of the study, compiled ahead of time (`compile_programs`)."""
+  lowerings = {f"{v.name}/train": functools.partial(lower_sweep, v) for v in variants}
+  lowerings.update({f"{v.name}/fits": functools.partial(lower_replay, v) for v in variants})
+  if tsne_variant is not None:
+    lowerings[f"{tsne_variant.name}/rollouts"] = functools.partial(lower_policy_rollouts, tsne_variant)
+  return compile_programs(lowerings)
+
+
+def run_variant(args, variant: Variant, programs: dict, tsne_wanted: bool) -> tuple[dict, dict | None]:
+  """Runs one variant's sweep, replays rep 0's fits, saves its policy, maps its states."""
+  name = variant.name
+  train = programs[f"{name}/train"]
+  states, metrics, run_s = run_sweep_program(train, variant)
+  print(f"[{name}] {variant.sweep.size} reps ran in {run_s:.1f} s ({run_s / args.iterations:.2f} s/iteration)",
         flush=True)
   state0 = select_run(states, 0)
-  hparams0 = jax.tree.map(jnp.asarray, select_run(variant.sweep.hparams, 0))
-  _, replay, fit_compile, fit_run = replay_fits(variant.learner, state0.buffer, hparams0, variant.config)
-  fit = fit_summary(metrics, replay, fit_compile, fit_run)
-  print(f"[{name}] rep 0's {args.iterations} fits alone: {fit_run:.2f} s (compile {fit_compile:.1f} s)", flush=True)
-  row = variant_row(variant, metrics, compile_s, run_s, fit)
+  start = time.perf_counter()
+  _, replay = jax.block_until_ready(programs[f"{name}/fits"].executable(state0.buffer,
+                                                                         select_run(variant.sweep.hparams, 0)))
+  fit_s = time.perf_counter() - start
+  print(f"[{name}] rep 0's {args.iterations} fits alone: {fit_s:.2f} s", flush=True)
+  row = variant_row(variant, metrics, train, run_s, fit_summary(metrics, replay, programs[f"{name}/fits"], fit_s))
   if not args.no_policies:
     row["policy_dir"] = save_policy(args.out, variant, states, metrics)
-  return variant, states, metrics, dict(row=row, replay=replay)
+  tsne = None
+  if tsne_wanted:
+    tsne = tsne_study(args.out, variant, programs[f"{name}/rollouts"], states, metrics, replay, args)
+    print(f"[{name}] greedy test rollouts of rep 0's {args.iterations} policies in {tsne['rollouts_s']:.1f} s; "
+          f"t-SNE of {tsne['points']} states in {tsne['tsne_s']:.1f} s", flush=True)
+  return row, tsne
 
 
 def main(argv=None) -> dict:
@@ -579,14 +695,20 @@ def main(argv=None) -> dict:
   os.makedirs(args.out, exist_ok=True)
   print(f"device {device_name()}, jax {jax.__version__}, load {os.getloadavg()[0]:.1f}", flush=True)
   start = time.perf_counter()
+  variants = [build_variant(name, args) for name in args.variants]
+  for v in variants:
+    print(f"[{v.name}] {v.env.spec.obs_size}-D state, {v.env.spec.num_actions} actions, {v.sweep.size} reps × "
+          f"{args.iterations} iterations × {args.rollouts}×{args.steps} samples, capacity "
+          f"{v.learner.config.capacity}", flush=True)
+  # Fig. 5.11 maps the 32-D states: the touch variant's (else the first variant's).
+  by_name = {v.name: v for v in variants}
+  tsne_variant = (by_name.get("touch", variants[0])) if args.tsne_points > 0 else None
+  programs = build_programs(variants, tsne_variant)
   rows, tsne = [], None
-  for name in args.variants:
-    variant, states, metrics, result = run_variant(args, name)
-    rows.append(result["row"])
-    tsne_wanted = args.tsne_points > 0 and tsne is None and (name == "touch" or "touch" not in args.variants)
-    if tsne_wanted:
-      tsne = tsne_study(args.out, variant, states, metrics, result["replay"], args)
-      print(f"[{name}] t-SNE of {tsne['points']} states in {tsne['tsne_s']:.1f} s", flush=True)
+  for v in variants:
+    row, mapped = run_variant(args, v, programs, v is tsne_variant)
+    rows.append(row)
+    tsne = mapped or tsne
   figures = [
     plot_curves(os.path.join(args.out, "fig5_10_learning.png"), rows, "rotation_deg",
                 "cap rotation of the greedy test (°)", "KDPP, bottle cap: test rollout per iteration",
@@ -596,8 +718,8 @@ def main(argv=None) -> dict:
                 hline=THESIS["dictionary_size_final"], hlabel="thesis 2493.8 at iteration 10"),
   ]
   summary = dict(device=device_name(), jax=jax.__version__, load_end=os.getloadavg()[0], small=args.small,
-                 wall_s=time.perf_counter() - start, thesis=THESIS, rows=rows, tsne=tsne,
-                 figures=figures + ([tsne["figure"]] if tsne else []))
+                 argv=list(argv) if argv is not None else None, wall_s=time.perf_counter() - start,
+                 thesis=THESIS, rows=rows, tsne=tsne, figures=figures + ([tsne["figure"]] if tsne else []))
   write_json(os.path.join(args.out, "cap_study.json"), summary)
   print_table(rows)
   print(f"\nwrote {os.path.join(args.out, 'cap_study.json')} and {', '.join(summary['figures'])} "

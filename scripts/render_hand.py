@@ -82,7 +82,9 @@ OUT = os.path.join("docs", "results", "hand", "render")
 # (iterations, rollouts) of the in-script run: finger as finger_study.py's repetition 0,
 # whose greedy test succeeds from iteration 14 on; cap: the thesis's 10 rollouts.
 QUICK_RUN = {"finger": (16, 5), "cap": (5, 10)}
-APT_HINT = "Debian/Ubuntu: apt-get install -y libosmesa6 (osmesa) or libegl1 + a GPU driver (egl)"
+APT_HINT = (
+  "Debian/Ubuntu: apt-get install -y libosmesa6 for osmesa; egl needs libegl1 with libegl-mesa0 (software) or "
+  "the NVIDIA driver")
 
 
 class GLUnavailable(RuntimeError):
@@ -157,9 +159,9 @@ class View:
 VIEWS = {
   # The finger bends in the y–z plane (hinges about x); seen from +x it flexes to the left.
   "finger": View(lookat=(0.0, -0.045, 0.025), distance=0.18, azimuth=180.0, elevation=-12.0),
-  # The fingers face each other along x over the cap at the origin; seen from above at an
-  # angle, so that abduction (along y, what turns the cap) and the cap's top stripe show.
-  "cap": View(lookat=(0.0, 0.0, 0.025), distance=0.17, azimuth=120.0, elevation=-40.0),
+  # The fingers face each other along x over the cap at the origin; seen from −y and
+  # above, so that abduction (along y, what turns the cap) and the cap's top stripe show.
+  "cap": View(lookat=(0.0, 0.0, 0.03), distance=0.19, azimuth=90.0, elevation=-50.0),
 }
 
 
@@ -557,29 +559,34 @@ def write_strip(path: str, frames: np.ndarray, labels: list[list[str]], indices:
   strip.save(path, optimize=True)
 
 
-def write_video(path: str, frames: np.ndarray, labels: list[list[str]], fps: float) -> str:
-  """Writes the labelled frames as a GIF (Pillow) or, for a .mp4 path, with imageio.
+def write_mp4(path: str, images: list, fps: float) -> bool:
+  """H.264 through imageio's ffmpeg plugin (optional); False if that is not installed."""
+  try:
+    import imageio.v3 as iio
+    import imageio_ffmpeg  # noqa: F401 -- the plugin's ffmpeg binary
+  except ImportError:
+    return False
+  arrays = np.stack([np.asarray(im)[: im.height // 2 * 2, : im.width // 2 * 2] for im in images])  # even sizes
+  iio.imwrite(path, arrays, fps=fps, codec="libx264", macro_block_size=1)
+  return True
 
-  Returns the path written.
 
-  Raises:
-    RuntimeError: .mp4 asked for without imageio and its ffmpeg plugin.
+def write_video(stem: str, frames: np.ndarray, labels: list[list[str]], fps: float, kind: str = "gif") -> str:
+  """Writes the labelled frames to ``stem.gif`` (Pillow) or ``stem.mp4`` (`kind` mp4).
+
+  mp4 needs imageio and imageio-ffmpeg; without them the GIF is written instead (and
+  the script says so). Returns the path written.
   """
   font_size = max(8, frames.shape[1] // 24)
   images = [labelled(f, lab[:2], font_size) for f, lab in zip(frames, labels)]
-  if path.endswith(".mp4"):
-    try:
-      import imageio.v3 as iio
-    except ImportError as e:
-      raise RuntimeError("--video mp4 needs imageio and imageio-ffmpeg (pip install imageio imageio-ffmpeg); "
-                         "--video gif needs only Pillow") from e
-    arrays = [np.asarray(im)[: im.height // 2 * 2, : im.width // 2 * 2] for im in images]  # even sizes for H.264
-    iio.imwrite(path, np.stack(arrays), fps=fps, codec="libx264", macro_block_size=1)
-    return path
+  if kind == "mp4":
+    if write_mp4(stem + ".mp4", images, fps):
+      return stem + ".mp4"
+    print("render_hand: imageio / imageio-ffmpeg not installed: writing a GIF instead of the mp4", file=sys.stderr)
   palette = [im.convert("P", palette=1, colors=128) for im in images]  # 1 = Image.Palette.ADAPTIVE
-  palette[0].save(path, save_all=True, append_images=palette[1:], duration=int(round(1000 / fps)), loop=0,
+  palette[0].save(stem + ".gif", save_all=True, append_images=palette[1:], duration=int(round(1000 / fps)), loop=0,
                   optimize=True)
-  return path
+  return stem + ".gif"
 
 
 # --- main -------------------------------------------------------------------------------
@@ -607,7 +614,8 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--width", type=int, default=480)
   p.add_argument("--height", type=int, default=360)
   p.add_argument("--strip-frames", type=int, default=8, help="frames in the PNG strip (default 8)")
-  p.add_argument("--video", choices=["gif", "mp4", "none"], default="gif")
+  p.add_argument("--video", choices=["gif", "mp4", "none"], default="gif",
+                 help="gif (Pillow, default), mp4 (needs imageio + imageio-ffmpeg, else a GIF) or none")
   p.add_argument("--fps", type=float, help="video frames per second (default: real time, 1 / 0.25 s)")
   p.add_argument("--out", default=OUT, help=f"output directory (default {OUT})")
   p.add_argument("--gl", choices=GL_BACKENDS, help="OpenGL backend (default: $MUJOCO_GL, else osmesa)")
@@ -683,7 +691,7 @@ def run(args) -> dict:
   written = [strip]
   if args.video != "none":
     fps = args.fps or 1.0 / env.control_period
-    written.append(write_video(os.path.join(args.out, f"{args.task}.{args.video}"), frames, labels, fps))
+    written.append(write_video(os.path.join(args.out, args.task), frames, labels, fps, args.video))
   qpos, _ = joint_states(args.task, episode)
   summary = dict(task=args.task, env=env.spec.name, policy=policy.kind, steps=steps, control_period=env.control_period,
                  width=args.width, height=args.height, gl=os.environ.get("MUJOCO_GL"), view=dataclasses.asdict(VIEWS[args.task]),
