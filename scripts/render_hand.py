@@ -10,9 +10,10 @@ the MJX env under `jax.jit`, exactly as `dpp_jax.train`'s greedy test rollout do
 `env.step`), and the env state after every step is kept. The policy is the greedy policy
 of a learner state restored from a `dpp_jax.checkpoint.Checkpointer` directory
 (``--checkpoint``, e.g. one written by ``dpp-train --env finger --checkpoint-dir ...``),
-or of a short learning run made here (``--train-iterations K``: LUDPP with P_NNS = 10 on
-the finger as ``scripts/finger_study.py --small``, KDPP with a small dictionary on the
-cap), or uniformly random actions (``--policy random``).
+or of a short learning run made here (``--train-iterations K``, default 16 on the finger
+and 5 on the cap: LUDPP with P_NNS = 10 on the finger as ``scripts/finger_study.py
+--small``, KDPP with a 256-entry dictionary on the cap; ``--save-checkpoint DIR`` keeps
+it), or uniformly random actions (``--policy random``).
 
 One frame per env step, not per physics substep: frame t shows the physics state after
 t actions (t = 0 the start state; one action is 0.25 s of simulated time), so the video
@@ -44,8 +45,8 @@ frames side by side, each labelled with time, step and the joint or cap angles),
 plugin are installed) and ``<task>_episode.json`` (where the policy came from, actions,
 rewards, angles per step, timings).
 
-  MUJOCO_GL=osmesa python scripts/render_hand.py --task finger --train-iterations 3
-  MUJOCO_GL=osmesa python scripts/render_hand.py --task cap --train-iterations 3
+  MUJOCO_GL=osmesa python scripts/render_hand.py --task finger      # CPU: ~60 s, most of it learning
+  MUJOCO_GL=osmesa python scripts/render_hand.py --task cap         # CPU: ~80 s
   MUJOCO_GL=egl python scripts/render_hand.py --task finger --checkpoint runs/finger_ck --run 0
   python scripts/render_hand.py --check-gl                   # only test the GL backend
 """
@@ -214,7 +215,8 @@ def render_model(task: str, env, width: int = 640, height: int = 480):
                               size=[0.45 * r, 0.003, 0.0006], rgba=[1, 1, 1, 1], **prop)
   model = spec.compile()
   if (model.nq, model.nv) != (env.mj_model.nq, env.mj_model.nv):
-    raise RuntimeError(f"render model has nq, nv = {model.nq}, {model.nv}; the env's {env.mj_model.nq}, {env.mj_model.nv}")
+    raise RuntimeError(f"render model has nq, nv = {model.nq}, {model.nv}; "
+                       f"the env's {env.mj_model.nq}, {env.mj_model.nv}")
   return model
 
 
@@ -328,11 +330,15 @@ def restore_policy(task: str, directory: str, *, step: int | None, run: int) -> 
   The env is the task's with default constants (the cap's touch variant follows the
   saved spec's name); the learner, TrainConfig and HParams are rebuilt from the saved
   meta, and `Checkpointer.restore` checks them against it before reading any array.
+  Opening a `Checkpointer` deletes unfinished ``*.orbax-checkpoint-tmp*`` steps: do not
+  point this at the directory of a run that is still saving.
 
   Raises:
     ValueError: the checkpoint belongs to another task, or `run` is out of range.
     dpp_jax.checkpoint.CheckpointError (and FileNotFoundError): as `Checkpointer.restore`.
   """
+  if not os.path.isdir(directory):  # a Checkpointer would create it
+    raise FileNotFoundError(f"no checkpoint directory {directory}")
   with ckpt.Checkpointer(directory, max_to_keep=None) as checkpointer:
     saved = checkpointer.read_meta(step)
     name = saved["env"]["name"]
@@ -440,17 +446,22 @@ def finger_target_qpos(env) -> np.ndarray:
   return qpos
 
 
-def touch_colours(model, touch_values: np.ndarray) -> np.ndarray:
-  """site_rgba [nsite, 4] with the zones f{f}_{zone} blended blue → red by T ∈ [0, 1]."""
+def touch_values(env, touch: np.ndarray) -> np.ndarray:
+  """T = tanh(f / touch_scale) ∈ [0, 1) of raw zone forces f [..., 2, 4] (N), as the env observes."""
+  return np.tanh(np.maximum(np.asarray(touch, np.float64), 0.0) / float(env.default_params().touch_scale))
+
+
+def touch_colours(model, values: np.ndarray) -> np.ndarray:
+  """site_rgba [nsite, 4] with the zones f{f}_{zone} blended blue → yellow by T [2, 4] ∈ [0, 1]."""
   import mujoco
   from envs_mjx.bottle_cap import ZONES
 
   rgba = model.site_rgba.copy()
   idle, pressed = np.array([0.3, 0.3, 0.9, 0.3]), np.array([1.0, 0.85, 0.0, 0.95])
-  for f in range(touch_values.shape[0]):
+  for f in range(values.shape[0]):
     for z, zone in enumerate(ZONES):
       i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, f"f{f}_{zone}")
-      rgba[i] = idle + float(np.clip(touch_values[f, z], 0, 1)) * (pressed - idle)
+      rgba[i] = idle + float(np.clip(values[f, z], 0, 1)) * (pressed - idle)
   return rgba
 
 
@@ -479,7 +490,7 @@ def render_frames(task: str, env, model, episode: Episode, view: View, width: in
   camera.lookat[:], camera.distance = view.lookat, view.distance
   camera.azimuth, camera.elevation = view.azimuth, view.elevation
   ghost = finger_target_qpos(env) if task == "finger" else None
-  touch = None if task == "finger" else np.tanh(np.maximum(episode.states.touch, 0.0))
+  touch = None if task == "finger" else touch_values(env, episode.states.touch)
   frames = np.zeros((qpos.shape[0], height, width, 3), np.uint8)
   with mujoco.Renderer(model, height, width) as renderer:
     for t in range(qpos.shape[0]):
@@ -504,7 +515,7 @@ def frame_label(task: str, env, episode: Episode, t: int) -> list[str]:
     lines.append("target 1.50, 1.00 (green)" if t == 0 else f"r = {float(episode.rewards[t - 1]):.0f}")
   else:
     phi = math.degrees(float(s.cap_angle - s.start_angle))
-    touch = np.tanh(np.maximum(np.asarray(s.touch, np.float64), 0.0)).max(axis=1)
+    touch = touch_values(env, s.touch).max(axis=1)
     lines.append(f"cap φ = {phi:.1f}° (goal 120°)")
     lines.append(f"touch {touch[0]:.2f} / {touch[1]:.2f}")
   return lines
@@ -595,7 +606,8 @@ def write_video(stem: str, frames: np.ndarray, labels: list[list[str]], fps: flo
 def build_parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--task", choices=TASKS, help="finger (§4.3.3) or cap (§5.3.1)")
-  p.add_argument("--checkpoint", help="a dpp_jax.checkpoint directory of a run on this task's env")
+  p.add_argument("--checkpoint", help="a dpp_jax.checkpoint directory of a run on this task's env "
+                 "(not one a run is still saving into: opening it removes unfinished steps)")
   p.add_argument("--step", type=int, help="checkpoint step (default: the newest)")
   p.add_argument("--run", type=int, default=0, help="run of a batched (sweep) checkpoint (default 0)")
   p.add_argument("--train-iterations", type=int,
@@ -654,7 +666,8 @@ def get_policy(args) -> tuple[Any, Policy]:
                                      rollouts=args.rollouts)
     sweep = make_sweep(hparams, seeds=[args.seed])
     state = learner.init(jax.random.split(sweep.keys[0])[0], select_run(sweep.hparams, 0))
-    return env, Policy("greedy", learner, state, select_run(sweep.hparams, 0), dict(source="untrained", algo=learner.name))
+    info = dict(source="untrained", algo=learner.name)
+    return env, Policy("greedy", learner, state, select_run(sweep.hparams, 0), info)
   print(f"render_hand: learning {args.train_iterations} iteration(s) on {args.task} "
         f"({args.rollouts} rollouts × {env.spec.horizon} steps each)", flush=True)
   return env, train_quick(args.task, env, iterations=args.train_iterations, rollouts=args.rollouts, seed=args.seed,
@@ -694,7 +707,8 @@ def run(args) -> dict:
     written.append(write_video(os.path.join(args.out, args.task), frames, labels, fps, args.video))
   qpos, _ = joint_states(args.task, episode)
   summary = dict(task=args.task, env=env.spec.name, policy=policy.kind, steps=steps, control_period=env.control_period,
-                 width=args.width, height=args.height, gl=os.environ.get("MUJOCO_GL"), view=dataclasses.asdict(VIEWS[args.task]),
+                 width=args.width, height=args.height, gl=os.environ.get("MUJOCO_GL"),
+                 view=dataclasses.asdict(VIEWS[args.task]),
                  source=policy.info, episode=episode_summary(args.task, env, episode, qpos),
                  seconds=dict(policy=t_policy - t0, rollout=t_rollout - t_policy, render=t_render - t_rollout,
                               total=time.perf_counter() - t0),

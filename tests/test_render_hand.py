@@ -1,0 +1,145 @@
+"""scripts/render_hand.py: headless frames of the finger and bottle-cap tasks.
+
+MuJoCo picks its OpenGL backend from MUJOCO_GL when it is first imported, and this test
+process may import mujoco (other test modules do) before any choice could be made here,
+so the script runs in subprocesses with MUJOCO_GL set: the environment's value if set,
+else the first of osmesa (the script's default; Debian: ``apt-get install -y libosmesa6``)
+and egl that renders. If none does, the rendering tests skip with the script's reason.
+Each run is tiny (64×48 frames, 3 steps, no learning) and checks that the files exist
+and show the model.
+"""
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCRIPT = os.path.join(ROOT, "scripts", "render_hand.py")
+BACKENDS = [os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else ["osmesa", "egl"]
+TINY = ("--width", "64", "--height", "48", "--steps", "3", "--strip-frames", "3")
+
+
+def run_script(backend, *args, timeout=180):
+  env = dict(os.environ, MUJOCO_GL=backend)
+  env.pop("PYOPENGL_PLATFORM", None)  # the script sets it for the backend
+  return subprocess.run([sys.executable, SCRIPT, *args], capture_output=True, text=True, env=env, timeout=timeout,
+                        cwd=ROOT)
+
+
+def load_script():
+  """The script as a module (its top level imports no mujoco: safe in this process)."""
+  if "render_hand" not in sys.modules:
+    spec = importlib.util.spec_from_file_location("render_hand", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["render_hand"] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+  return sys.modules["render_hand"]
+
+
+@pytest.fixture(scope="module")
+def gl():
+  """The first backend of BACKENDS that renders; skips the test if none does."""
+  reasons = []
+  for backend in BACKENDS:
+    proc = run_script(backend, "--check-gl", timeout=120)
+    if proc.returncode == 0:
+      return backend
+    reasons.append((proc.stderr.strip().splitlines() or [f"MUJOCO_GL={backend}: exit {proc.returncode}"])[-1])
+  pytest.skip("no OpenGL backend renders: " + " | ".join(reasons))
+
+
+def assert_shows_the_model(image: np.ndarray):
+  """Not one colour, and reddish pixels (finger skin, cap) on the bluish sky."""
+  rgb = np.asarray(image, np.float64)[..., :3]
+  assert rgb.std() > 5.0, rgb.std()
+  reddish = (rgb[..., 0] - rgb[..., 2]) > 30
+  assert reddish.mean() > 0.01, reddish.mean()
+
+
+def gif_frames(path):
+  from PIL import Image, ImageSequence
+
+  with Image.open(path) as im:
+    return [np.asarray(f.convert("RGB")) for f in ImageSequence.Iterator(im)]
+
+
+def check_outputs(out, task, steps=3):
+  from PIL import Image
+
+  strip = np.asarray(Image.open(out / f"{task}_strip.png").convert("RGB"))
+  assert strip.shape[0] > 48 and strip.shape[1] >= 3 * 64, strip.shape  # 3 labelled tiles
+  assert_shows_the_model(strip)
+  frames = gif_frames(out / f"{task}.gif")
+  assert len(frames) == steps + 1
+  for frame in frames:
+    assert_shows_the_model(frame)
+  summary = json.loads((out / f"{task}_episode.json").read_text())
+  assert len(summary["episode"]["actions"]) == steps and len(summary["episode"]["qpos"]) == steps + 1
+  return summary
+
+
+def save_untrained_checkpoint(directory, runs=2):
+  """A batched step-0 checkpoint of LUDPP on the finger (no learning: θ = 0)."""
+  import envs_mjx
+  from dpp_jax import checkpoint as ckpt
+  from dpp_jax import features
+  from dpp_jax.hparams import HParams
+  from dpp_jax.learners.ludpp import ludpp
+  from dpp_jax.sweep import make_sweep
+  from dpp_jax.train import TrainConfig, make_trainer
+
+  env = envs_mjx.make_env("finger")
+  learner = ludpp(env.spec, grid=features.default_grid(env.spec, per_state_dim=3), num_nearest=2, capacity=16)
+  config = TrainConfig(iterations=1, rollouts=1, steps=3)
+  sweep = make_sweep(HParams(eta=1e-4, sigma=0.01), seeds=range(runs))
+  state = jax.vmap(make_trainer(env, learner, config).init)(sweep.keys, sweep.hparams)
+  meta = ckpt.run_meta(env.spec, learner, config, sweep.host_hparams, seeds=sweep.seeds.tolist())
+  with ckpt.Checkpointer(directory) as checkpointer:
+    checkpointer.save(0, state, {}, meta)
+
+
+def test_render_model_keeps_the_env_kinematics():
+  try:
+    import mujoco
+  except Exception as e:  # noqa: BLE001 -- MUJOCO_GL=osmesa without libOSMesa: AttributeError from PyOpenGL
+    pytest.skip(f"mujoco does not import with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: {type(e).__name__}: {e}")
+  script = load_script()
+  rng = np.random.default_rng(0)
+  for task in script.TASKS:
+    env = script.make_env(task)
+    m_env, m_render = env.mj_model, script.render_model(task, env)
+    d_env, d_render = mujoco.MjData(m_env), mujoco.MjData(m_render)
+    d_env.qpos[:] = d_render.qpos[:] = rng.uniform(0.0, 0.3, m_env.nq)
+    mujoco.mj_forward(m_env, d_env)
+    mujoco.mj_forward(m_render, d_render)
+    np.testing.assert_allclose(d_render.xpos, d_env.xpos, atol=1e-12)
+    np.testing.assert_allclose(d_render.xquat, d_env.xquat, atol=1e-12)
+    assert m_render.nbody == m_env.nbody and m_render.nsite == m_env.nsite
+
+
+def test_cap_random_policy_renders(gl, tmp_path):
+  proc = run_script(gl, "--task", "cap", "--policy", "random", *TINY, "--out", str(tmp_path))
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  summary = check_outputs(tmp_path, "cap")
+  assert summary["policy"] == "random" and summary["env"] == "bottle_cap"
+
+
+def test_finger_greedy_policy_from_a_batched_checkpoint_renders(gl, tmp_path):
+  ck = tmp_path / "ck"
+  save_untrained_checkpoint(ck)
+  out = tmp_path / "out"
+  proc = run_script(gl, "--task", "finger", "--checkpoint", str(ck), "--run", "1", *TINY, "--out", str(out))
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  summary = check_outputs(out, "finger")
+  assert summary["source"]["source"] == "checkpoint" and summary["source"]["runs"] == 2
+  assert summary["source"]["run"] == 1 and summary["source"]["algo"] == "ludpp"
+  assert summary["episode"]["actions"] == [0, 0, 0]  # θ = 0: all preferences tie, argmax takes action 0
+  # The same checkpoint does not pass for the other task.
+  wrong = run_script(gl, "--task", "cap", "--checkpoint", str(ck), *TINY, "--out", str(out))
+  assert wrong.returncode == 2 and "not of --task cap" in wrong.stderr
