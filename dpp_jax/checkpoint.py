@@ -339,11 +339,14 @@ class Checkpointer:
     restored = ckpt.restore(abstract_state(trainer, key, hparams), meta)
 
   Args:
-    directory: the checkpoint directory (created if missing).
+    directory: the checkpoint directory (created if missing, unless ``read_only``).
     max_to_keep: keep the newest k steps (None keeps all).
+    read_only: only list and restore: nothing in the directory is created, cleaned or
+      deleted, so a reader (a plotting or rendering script) never removes the unfinished
+      step of a run that is still saving there; `save` raises.
   """
 
-  def __init__(self, directory, max_to_keep: int | None = 3):
+  def __init__(self, directory, max_to_keep: int | None = 3, *, read_only: bool = False):
     import orbax.checkpoint as ocp
 
     if max_to_keep is not None and (isinstance(max_to_keep, bool) or not isinstance(max_to_keep, int) or max_to_keep < 1):
@@ -351,16 +354,21 @@ class Checkpointer:
     self._ocp = ocp
     self._directory = os.path.abspath(os.fspath(directory))
     self.max_to_keep = max_to_keep
+    self.read_only = bool(read_only)
+    if self.read_only and not os.path.isdir(self._directory):
+      raise FileNotFoundError(f"no checkpoint directory {self._directory}")
     options = ocp.CheckpointManagerOptions(
       preservation_policy=ocp.checkpoint_managers.LatestN(max_to_keep),
       enable_async_checkpointing=False,  # save() returns once the step is renamed into place
       todelete_subdir=_TRASH,  # old steps leave the listing by one rename
-      create=True,
+      create=not self.read_only,
+      read_only=self.read_only,
     )
-    # Leftovers of a killed process, removed before orbax lists the steps (orbax's own
-    # `cleanup_tmp_directories` runs in a background thread; this is synchronous).
-    self._remove_temporaries()
-    self._empty_trash()
+    if not self.read_only:
+      # Leftovers of a killed process, removed before orbax lists the steps (orbax's own
+      # `cleanup_tmp_directories` runs in a background thread; this is synchronous).
+      self._remove_temporaries()
+      self._empty_trash()
     self._manager = ocp.CheckpointManager(self._directory, options=options)
 
   @property
@@ -412,10 +420,13 @@ class Checkpointer:
       seconds: optional [step] wall-clock seconds at the end of each iteration.
 
     Raises:
+      PermissionError: the checkpointer is ``read_only``.
       NonFiniteError: a run's learner weights hold NaN/Inf (nothing is written).
       ValueError: `step` disagrees with the state or the metrics, or is not after the
         newest step on disk.
     """
+    if self.read_only:
+      raise PermissionError(f"this Checkpointer of {self._directory} is read_only: it does not save")
     ocp = self._ocp
     step = int(step)
     batch = _batch_size(state)
@@ -530,8 +541,8 @@ class Checkpointer:
         if not fallback:
           raise CheckpointCorruptError(f"{e}\n(restore(..., fallback=True) uses the newest good step instead)") from e
         skipped.append((s, str(e)))
-        where = self._quarantine(s)
-        warnings.warn(f"skipping damaged checkpoint step {s} (moved to {where}): {e}", RuntimeWarning, stacklevel=2)
+        where = "left in place: read_only" if self.read_only else f"moved to {self._quarantine(s)}"
+        warnings.warn(f"skipping damaged checkpoint step {s} ({where}): {e}", RuntimeWarning, stacklevel=2)
         continue
       seconds = manifest.get("seconds")
       seconds = np.asarray(seconds if seconds is not None else [np.nan] * s, np.float64)

@@ -330,8 +330,8 @@ def restore_policy(task: str, directory: str, *, step: int | None, run: int) -> 
   The env is the task's with default constants (the cap's touch variant follows the
   saved spec's name); the learner, TrainConfig and HParams are rebuilt from the saved
   meta, and `Checkpointer.restore` checks them against it before reading any array.
-  Opening a `Checkpointer` deletes unfinished ``*.orbax-checkpoint-tmp*`` steps: do not
-  point this at the directory of a run that is still saving.
+  The checkpointer is opened ``read_only``: the directory of a run that is still saving
+  can be read (its newest finished step) without disturbing the step in progress.
 
   Raises:
     ValueError: the checkpoint belongs to another task, or `run` is out of range.
@@ -339,7 +339,7 @@ def restore_policy(task: str, directory: str, *, step: int | None, run: int) -> 
   """
   if not os.path.isdir(directory):  # a Checkpointer would create it
     raise FileNotFoundError(f"no checkpoint directory {directory}")
-  with ckpt.Checkpointer(directory, max_to_keep=None) as checkpointer:
+  with ckpt.Checkpointer(directory, max_to_keep=None, read_only=True) as checkpointer:
     saved = checkpointer.read_meta(step)
     name = saved["env"]["name"]
     if (task == "finger") != (name == "finger") or (task == "cap" and not name.startswith("bottle_cap")):
@@ -607,7 +607,7 @@ def build_parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--task", choices=TASKS, help="finger (§4.3.3) or cap (§5.3.1)")
   p.add_argument("--checkpoint", help="a dpp_jax.checkpoint directory of a run on this task's env "
-                 "(not one a run is still saving into: opening it removes unfinished steps)")
+                 "(read only: a run may still be saving into it)")
   p.add_argument("--step", type=int, help="checkpoint step (default: the newest)")
   p.add_argument("--run", type=int, default=0, help="run of a batched (sweep) checkpoint (default 0)")
   p.add_argument("--train-iterations", type=int,

@@ -385,3 +385,28 @@ def test_sigkill_at_random_moments_leaves_a_checkpoint_that_restores(tmp_path):
                           env=env, timeout=300)
   assert verify.returncode == 0, verify.stderr[-3000:]
   assert verify.stdout.split() == ["verified", *map(str, steps)]
+
+
+def test_read_only_reader_never_touches_a_run_in_progress(saved, tmp_path):
+  """A reader (plot / render script) opened while a run is saving must not delete the
+  run's unfinished step, its trash or a damaged step; it restores and refuses to save."""
+  directory, result, seen = saved
+  directory = _copy(directory, tmp_path)
+  unfinished = directory / "15.orbax-checkpoint-tmp-1234"
+  unfinished.mkdir()
+  (unfinished / "partial").write_bytes(b"x")
+  before = sorted(os.listdir(directory))
+  reader = ck.Checkpointer(directory, read_only=True)
+  assert reader.all_steps() == [5, 10]
+  restored = reader.restore(_target(), META)
+  _assert_trees_equal(result.state, restored.state)
+  with pytest.raises(PermissionError, match="read_only"):
+    reader.save(15, result.state, result.metrics, META)
+  for f in _array_files(directory / "10"):  # damage step 10: fallback skips it, moves nothing
+    open(f, "wb").close()
+  with pytest.warns(RuntimeWarning, match="left in place: read_only"):
+    assert reader.restore(_target(), META, fallback=True).step == 5
+  reader.close()
+  assert sorted(os.listdir(directory)) == before and (unfinished / "partial").exists()
+  with pytest.raises(FileNotFoundError, match="no checkpoint directory"):
+    ck.Checkpointer(tmp_path / "missing", read_only=True)
