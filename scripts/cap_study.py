@@ -562,8 +562,9 @@ def plot_tsne(path: str, xy: np.ndarray, value: np.ndarray, iteration: np.ndarra
   """Fig. 5.11: the embedded states coloured by V, test rollouts of `arrows` as arrows."""
   plt = _plt()
   fig, axes = plt.subplots(1, 2, figsize=(11, 4.6))
-  sc = axes[0].scatter(xy[:, 0], xy[:, 1], c=value, s=6, cmap="coolwarm")
-  fig.colorbar(sc, ax=axes[0], label="V = L_ηΨ (final Ψ)")
+  lo, hi = np.percentile(value, [2, 98])
+  sc = axes[0].scatter(xy[:, 0], xy[:, 1], c=value, s=6, cmap="coolwarm", vmin=lo, vmax=hi)
+  fig.colorbar(sc, ax=axes[0], label="V − log|A|/η  (V = L_ηΨ, final Ψ; 2–98 % range)")
   sc2 = axes[1].scatter(xy[:, 0], xy[:, 1], c=iteration, s=6, cmap="viridis")
   fig.colorbar(sc2, ax=axes[1], label="iteration of the sample")
   paths = xy[is_path].reshape(-1, path_len, 2)
@@ -598,14 +599,16 @@ def tsne_study(out: str, variant: Variant, program: Program, states, metrics: di
   buffer_obs = np.asarray(state0.buffer.data.obs)[: int(state0.buffer.size)]
   points, iteration, is_path = tsne_points(variant, buffer_obs, paths["obs"], args.tsne_points, args.seed_offset)
   value = state_values(variant.learner, final, hparams, points)
+  # L_ηΨ ≥ max_a Ψ and = log|A|/η at Ψ ≡ 0 (eq. 3.14): plotted relative to that constant.
+  shift = math.log(variant.env.spec.num_actions) / float(hparams.eta)
   scaled = points / np.asarray(variant.env.spec.obs_scale)[None, :]  # the kernel's units
   start = time.perf_counter()
   xy = tsne_embedding(scaled, args.seed_offset)
   tsne_s = time.perf_counter() - start
   title = (f"t-SNE of the {variant.env.spec.obs_size}-D states of repetition 0 ({variant.name}): "
            f"{int((~is_path).sum())} learning samples + {paths['obs'].shape[0]} test rollouts")
-  figure = plot_tsne(os.path.join(out, "fig5_11_tsne.png"), xy, value, iteration, is_path, paths["obs"].shape[1],
-                     ARROW_ITERATIONS, title)
+  figure = plot_tsne(os.path.join(out, "fig5_11_tsne.png"), xy, value - shift, iteration, is_path,
+                     paths["obs"].shape[1], ARROW_ITERATIONS, title)
   scale = variant.extra["reward_scale"]
   replay_rotation = rotation_degrees(paths["reward"].sum(1), scale)
   run_rotation = rotation_degrees(metrics["test_reward"][0], scale)
@@ -614,7 +617,7 @@ def tsne_study(out: str, variant: Variant, program: Program, states, metrics: di
   return dict(
     figure=figure, variant=variant.name, points=int(points.shape[0]), samples=int((~is_path).sum()),
     rollouts_compile_s=program.compile_s, rollouts_s=rollouts_s, tsne_s=tsne_s,
-    value_range=[float(value.min()), float(value.max())],
+    value_range=[float(value.min()), float(value.max())], value_shift=shift,
     replay_test_rotation_deg=replay_rotation.tolist(), run_test_rotation_deg=run_rotation.tolist(),
     replay_minus_run_max_abs_deg=float(np.max(np.abs(replay_rotation - run_rotation))),
     final_policy=dict(action=paths["action"][-1].tolist(), rotation_deg=final_path.tolist(),

@@ -211,6 +211,9 @@ def main():
   p.add_argument("--sequential", action="store_true",
                  help="one repetition at a time (bounded memory; the JSON is rewritten after each)")
   p.add_argument("--out", default="docs/results/hand")
+  p.add_argument("--save-checkpoint", default=None,
+                 help="save the first call's runs (rep 0 with --sequential) here with dpp_jax.checkpoint, "
+                      "for scripts/render_hand.py --checkpoint")
   args = p.parse_args()
 
   num_nearest = args.num_nearest or (10 if args.small else 500)
@@ -248,12 +251,27 @@ def main():
       metrics["proxy_count"] = proxy_active_counts(grid, states.buffer, cfg.iterations,
                                                    cfg.samples_per_iteration,
                                                    min(args.proxy_nearest, grid.size))
+    if first_state is None and args.save_checkpoint:
+      save_runs(args.save_checkpoint, env, learner, cfg, states, metrics, part(sweep.host_hparams, i))
     first_state = select_run(states, 0).learner_state if first_state is None else first_state
     done.append(metrics)
     merged = {k: np.concatenate([m[k] for m in done]) for k in done[0]}
     print(f"reps {i + 1}–{i + chunk} ran; {run_s:.1f} s so far", flush=True)
     report(args, env, learner, grid, cfg, merged, first_state, select_run(sweep.hparams, 0),
            num_nearest, capacity, tag, compile_s, run_s, final=i + chunk >= args.reps)
+
+
+def save_runs(directory, env, learner, cfg, states, metrics, host_hparams):
+  """One checkpoint step (T) of a batch of finished runs, restorable by render_hand.py."""
+  from dpp_jax import checkpoint as ckpt
+
+  meta = ckpt.run_meta(env.spec, learner, cfg, host_hparams)
+  with ckpt.Checkpointer(directory, max_to_keep=1) as checkpointer:
+    step = ckpt.state_step(states)
+    if checkpointer.latest_step() is not None:
+      raise ValueError(f"--save-checkpoint {directory} already holds a checkpoint: choose an empty directory")
+    checkpointer.save(step, states, {k: v for k, v in metrics.items() if k != "proxy_count"}, meta)
+  print(f"saved the runs' step {step} to {directory}", flush=True)
 
 
 def report(args, env, learner, grid, cfg, metrics, learner_state, hparams0, num_nearest, capacity,

@@ -41,7 +41,8 @@ for s in "$@"; do
                     --cases "${LINEAR_CASES:-finger-531441,reacher4-531441,reacher3-19683,pendulum-3600}" ;;
     fig4_4) stage fig4_4 200 python3 scripts/linear_study.py fig4_4 --out /tmp/res/fig4_4 ;;
     fig4_6) stage fig4_6 240 python3 scripts/linear_study.py fig4_6 --dofs "${LINEAR_DOFS:-3,4}" --out /tmp/res/fig4_6 ;;
-    finger) stage finger 300 python3 scripts/finger_study.py --solver dual --sequential --out /tmp/res/finger ;;
+    finger) stage finger 300 python3 scripts/finger_study.py --solver dual --sequential --out /tmp/res/finger \
+              --save-checkpoint /tmp/res/finger/policy ;;
     cap) stage cap 200 python3 scripts/cap_study.py --out /tmp/res/cap ;;
     render) MUJOCO_GL=egl stage render 90 python3 scripts/render_hand.py --gl egl --task finger \
               --checkpoint /tmp/res/finger/policy --out /tmp/res/render ;;
