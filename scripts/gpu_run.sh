@@ -33,18 +33,18 @@ for s in "$@"; do
                --pref-states 50000 --pref-capacity 1024,4096 --json "$OUT/bench_gpu_40.json" ;;
     ch5_40) stage ch5_40 420 "${CH5[@]}" --dofs 40 --out /tmp/res/ch5_40 ;;
     ch5_20) stage ch5_20 330 "${CH5[@]}" --dofs 20 --out /tmp/res/ch5_20 ;;
-    ch5_20_kdpp) stage ch5_20_kdpp 110 "${CH5[@]}" --dofs 20 --algos kdpp --out /tmp/res/ch5_20_kdpp ;;
+    ch5_20_kdpp) stage ch5_20_kdpp 100 "${CH5[@]}" --dofs 20 --algos kdpp --out /tmp/res/ch5_20_kdpp ;;
     ch5_40_rest) stage ch5_40_rest 480 "${CH5[@]}" --dofs 40 --algos klspe,klspi --out /tmp/res/ch5_40_rest ;;
-    bench_pref) stage bench_pref 45 python3 scripts/bench.py --dofs '' --pref-states 50000 --pref-capacity 1024,4096 \
+    bench_pref) stage bench_pref 40 python3 scripts/bench.py --dofs '' --pref-states 50000 --pref-capacity 1024,4096 \
                   --json "$OUT/bench_gpu_pref.json" ;;
     linear_bench) stage linear_bench 150 python3 scripts/linear_study.py bench --out /tmp/res/linear_bench \
                     --cases "${LINEAR_CASES:-finger-531441,reacher4-531441,reacher3-19683,pendulum-3600}" ;;
     fig4_4) stage fig4_4 200 python3 scripts/linear_study.py fig4_4 --out /tmp/res/fig4_4 ;;
     fig4_6) stage fig4_6 240 python3 scripts/linear_study.py fig4_6 --dofs "${LINEAR_DOFS:-3,4}" --out /tmp/res/fig4_6 ;;
-    finger) stage finger 300 python3 scripts/finger_study.py --solver dual --sequential --out /tmp/res/finger \
+    finger) stage finger 170 python3 scripts/finger_study.py --solver dual --sequential --out /tmp/res/finger \
               --save-checkpoint /tmp/res/finger/policy ;;
-    cap) stage cap 200 python3 scripts/cap_study.py --out /tmp/res/cap ;;
-    render) MUJOCO_GL=egl stage render 90 python3 scripts/render_hand.py --gl egl --task finger \
+    cap) stage cap 170 python3 scripts/cap_study.py --out /tmp/res/cap ;;
+    render) MUJOCO_GL=egl stage render 40 python3 scripts/render_hand.py --gl egl --task finger \
               --checkpoint /tmp/res/finger/policy --out /tmp/res/render ;;
     *) echo "unknown stage $s" | tee -a "$OUT/stages.txt" ;;
   esac
