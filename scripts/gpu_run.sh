@@ -43,7 +43,7 @@ for s in "$@"; do
     fig4_6) stage fig4_6 240 python3 scripts/linear_study.py fig4_6 --dofs "${LINEAR_DOFS:-3,4}" --out /tmp/res/fig4_6 ;;
     finger) stage finger 170 python3 scripts/finger_study.py --solver dual --sequential --out /tmp/res/finger \
               --save-checkpoint /tmp/res/finger/policy ;;
-    cap) stage cap 170 python3 scripts/cap_study.py --out /tmp/res/cap ;;
+    cap) stage cap 170 python3 scripts/cap_study.py --no-policies --out /tmp/res/cap ;;
     render) MUJOCO_GL=egl stage render 40 python3 scripts/render_hand.py --gl egl --task finger \
               --checkpoint /tmp/res/finger/policy --out /tmp/res/render ;;
     *) echo "unknown stage $s" | tee -a "$OUT/stages.txt" ;;
