@@ -121,7 +121,8 @@ from mujoco import mjx
 
 from dpp_jax.env import EnvSpec
 from envs_mjx import pam
-from envs_mjx.finger import KINEMATICS, _check_time, _default_float, _is_concrete, tendon_jacobian
+from envs_mjx._checks import check_init_pressure, check_signs, check_time, default_float, is_concrete
+from envs_mjx.finger import KINEMATICS, tendon_jacobian
 
 NUM_FINGERS = 2
 JOINTS = ("abduction", "mcp", "pip")
@@ -437,9 +438,9 @@ class BottleCap:
     if not (math.isfinite(self.timestep) and 0 < self.timestep <= 0.05):
       raise ValueError(f"timestep must be in (0, 0.05] s, got {self.timestep}")
     object.__setattr__(self, "timestep", float(self.timestep))
-    period = _check_time("control_period", self.control_period, self.timestep)
+    period = check_time("control_period", self.control_period, self.timestep)
     action_time = self.control_period if self.action_time is None else self.action_time
-    active = _check_time("action_time", action_time, self.timestep)
+    active = check_time("action_time", action_time, self.timestep)
     if active > period:
       raise ValueError(f"action_time ({action_time} s) must be <= control_period ({self.control_period} s)")
     object.__setattr__(self, "control_period", float(self.control_period))
@@ -484,7 +485,7 @@ class BottleCap:
 
   def default_params(self) -> BottleCapParams:
     """The defaults of the module docstring, in jax's default float dtype."""
-    dtype = _default_float()
+    dtype = default_float()
     k = KINEMATICS
     muscle = pam.default_pam_params(dtype)
     arms = np.repeat([ABDUCTION_MOMENT_ARM, k["moment_arm_b"], k["moment_arm_a"]] * NUM_FINGERS, 2)
@@ -513,30 +514,20 @@ class BottleCap:
       ValueError: naming the first field outside its allowed range.
     """
     pam.check_pam_params(params.pam)
-    p_min = np.asarray(params.pam.min_pressure, np.float64)
-    p_max = np.asarray(params.pam.max_pressure, np.float64)
-    p0 = np.asarray(params.init_pressure, np.float64)
-    if p0.shape != (NUM_MUSCLES,) or not np.all((p0 >= p_min) & (p0 <= p_max)):
-      raise ValueError(f"init_pressure must be [12] within [min_pressure, max_pressure] = "
-                       f"[{p_min.min()}, {p_max.max()}] Pa, got {p0}")
+    check_init_pressure(params.pam, params.init_pressure, NUM_MUSCLES)
     lo, hi = _joint_bounds()
     for name in ("init_theta", "neutral_angle"):
       v = np.asarray(getattr(params, name), np.float64)
       if v.shape != (NUM_JOINTS,) or not np.all(np.isfinite(v) & (v >= lo) & (v <= hi)):
         raise ValueError(f"{name} must be [6] within the joint ranges {lo} .. {hi} rad, got {v}")
-    for name, strict in (("damping", False), ("armature", True), ("cap_damping", False),
-                         ("cap_frictionloss", False), ("touch_scale", True), ("reward_scale", False),
-                         ("success_angle", True)):
-      v = np.asarray(getattr(params, name), np.float64)
-      ok = np.isfinite(v) & ((v > 0) if strict else (v >= 0))
-      if not np.all(ok):
-        raise ValueError(f"{name} must be finite and {'>' if strict else '>='} 0, got {v}")
+    check_signs(params, positive=("armature", "touch_scale", "success_angle"),
+                nonnegative=("damping", "cap_damping", "cap_frictionloss", "reward_scale"))
     return params
 
   # Physics --------------------------------------------------------------------------------
 
   def _model(self, params: BottleCapParams):
-    model, data, jac = _mjx_model_and_data(self.timestep, _default_float())
+    model, data, jac = _mjx_model_and_data(self.timestep, default_float())
     dtype = model.dof_damping.dtype
     damping = jnp.concatenate([jnp.asarray(params.damping, dtype), jnp.asarray(params.cap_damping, dtype)[None]])
     armature = jnp.concatenate([jnp.asarray(params.armature, dtype), model.dof_armature[CAP_QPOS:]])
@@ -547,7 +538,7 @@ class BottleCap:
   def muscle_forces(self, params: BottleCapParams, qpos: ArrayLike, qvel: ArrayLike,
                     pressure: ArrayLike) -> jax.Array:
     """F [12] (N) at (q, q̇) [7] and P [12] (Pa): (F.1)–(F.2) of `envs_mjx.finger`."""
-    _, _, jac = _mjx_model_and_data(self.timestep, _default_float())
+    _, _, jac = _mjx_model_and_data(self.timestep, default_float())
     dtype = params.init_theta.dtype
     jac = jnp.asarray(jac, dtype)[:, :NUM_JOINTS]
     q = jnp.asarray(qpos, dtype)[:NUM_JOINTS]
@@ -597,7 +588,7 @@ class BottleCap:
   def reset(self, params: BottleCapParams, key: ArrayLike) -> BottleCapState:
     """The start state (deterministic; `key` unused). Checks concrete params."""
     del key
-    if _is_concrete(params):
+    if is_concrete(params):
       self.check_params(params)
     dtype = params.init_theta.dtype
     zero = jnp.zeros((), dtype)

@@ -124,6 +124,7 @@ from mujoco import mjx
 
 from dpp_jax.env import EnvSpec
 from envs_mjx import pam
+from envs_mjx._checks import check_init_pressure, check_signs, check_time, default_float, is_concrete
 
 # --- the Shadow hand first finger, transcribed (module docstring) ----------------------
 
@@ -310,14 +311,6 @@ def _mjx_model_and_data(timestep: float, dtype: np.dtype):
   return model, data, tendon_jacobian(m)
 
 
-def _default_float() -> np.dtype:
-  return jax.dtypes.canonicalize_dtype(np.float64)
-
-
-def _is_concrete(tree) -> bool:
-  return not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree))
-
-
 # --- actions ---------------------------------------------------------------------------
 
 
@@ -337,18 +330,6 @@ def valve_commands(action: ArrayLike) -> jax.Array:
   digits = (action // jnp.asarray(_digit_powers(), jnp.int32)) % 3
   valid = (action >= 0) & (action < NUM_ACTIONS)
   return jnp.where(valid, digits - 1, 0).astype(jnp.int32)
-
-
-def _check_time(name: str, value, timestep: float) -> int:
-  if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-    raise ValueError(f"{name} must be a float (s), got {value!r}")
-  value = float(value)
-  if not math.isfinite(value) or value <= 0:
-    raise ValueError(f"{name} must be finite and > 0 s, got {value}")
-  n = round(value / timestep)
-  if n < 1 or abs(n * timestep - value) > 1e-9 * max(1.0, value):
-    raise ValueError(f"{name} = {value} s must be a whole number of timesteps ({timestep} s)")
-  return n
 
 
 @dataclasses.dataclass(frozen=True)
@@ -378,9 +359,9 @@ class Finger:
     if not (math.isfinite(self.timestep) and 0 < self.timestep <= 0.05):
       raise ValueError(f"timestep must be in (0, 0.05] s, got {self.timestep}")
     object.__setattr__(self, "timestep", float(self.timestep))
-    period = _check_time("control_period", self.control_period, self.timestep)
+    period = check_time("control_period", self.control_period, self.timestep)
     action_time = self.control_period if self.action_time is None else self.action_time
-    active = _check_time("action_time", action_time, self.timestep)
+    active = check_time("action_time", action_time, self.timestep)
     if active > period:
       raise ValueError(f"action_time ({action_time} s) must be <= control_period ({self.control_period} s)")
     object.__setattr__(self, "control_period", float(self.control_period))
@@ -422,7 +403,7 @@ class Finger:
 
   def default_params(self) -> FingerParams:
     """The defaults of the module docstring, in jax's default float dtype."""
-    dtype = _default_float()
+    dtype = default_float()
     k = KINEMATICS
     muscle = pam.default_pam_params(dtype)
     arms = (k["moment_arm_a"], k["moment_arm_a"], k["moment_arm_b"], k["moment_arm_b"])
@@ -447,32 +428,19 @@ class Finger:
       ValueError: naming the first constant outside its allowed range.
     """
     pam.check_pam_params(params.pam)
-    p_min = np.asarray(params.pam.min_pressure, np.float64)
-    p_max = np.asarray(params.pam.max_pressure, np.float64)
-    p0 = np.asarray(params.init_pressure, np.float64)
-    if p0.shape[-1:] != (NUM_VALVES,) or not np.all((p0 >= p_min) & (p0 <= p_max)):
-      raise ValueError(f"init_pressure must be [4] within [min_pressure, max_pressure] = "
-                       f"[{p_min.min()}, {p_max.max()}] Pa, got {p0}")
+    check_init_pressure(params.pam, params.init_pressure, NUM_VALVES)
     lo, hi = KINEMATICS["joint_range"]
     for name in ("init_theta", "neutral_angle", "target"):
       v = np.asarray(getattr(params, name), np.float64)
       if v.shape[-1:] != (2,) or not np.all(np.isfinite(v) & (v >= lo) & (v <= hi)):
         raise ValueError(f"{name} must be [2] within the joint range [{lo}, {hi}] rad, got {v}")
-    damping = np.asarray(params.damping, np.float64)
-    if not np.all(np.isfinite(damping) & (damping >= 0)):
-      raise ValueError(f"damping must be >= 0, got {damping}")
-    armature = np.asarray(params.armature, np.float64)
-    if not np.all(np.isfinite(armature) & (armature > 0)):
-      raise ValueError(f"armature must be > 0, got {armature}")
-    scale = np.asarray(params.reward_scale, np.float64)
-    if not np.all(np.isfinite(scale) & (scale >= 0)):
-      raise ValueError(f"reward_scale must be finite and >= 0, got {scale}")
+    check_signs(params, positive=("armature",), nonnegative=("damping", "reward_scale"))
     return params
 
   # Physics ------------------------------------------------------------------------------
 
   def _model_and_template(self, params: FingerParams):
-    model, data, jac = _mjx_model_and_data(self.timestep, _default_float())
+    model, data, jac = _mjx_model_and_data(self.timestep, default_float())
     idx = np.asarray(QPOS_INDEX)
     order = np.argsort(idx)  # dof order → (a, b) index
     dtype = model.dof_damping.dtype
@@ -492,7 +460,7 @@ class Finger:
     self, params: FingerParams, theta: ArrayLike, theta_dot: ArrayLike, pressure: ArrayLike
   ) -> jax.Array:
     """F [4] (N) of the muscles at (θ, θ̇) [2] and P [4] (Pa): (F.1)–(F.2)."""
-    _, _, jac = _mjx_model_and_data(self.timestep, _default_float())
+    _, _, jac = _mjx_model_and_data(self.timestep, default_float())
     dtype = params.init_theta.dtype
     jac = jnp.asarray(jac, dtype)
     q = self._qpos(jnp.asarray(theta, dtype))
@@ -561,7 +529,7 @@ class Finger:
   def reset(self, params: FingerParams, key: ArrayLike) -> FingerState:
     """The start state (deterministic; `key` is unused). Checks concrete params."""
     del key
-    if _is_concrete(params):
+    if is_concrete(params):
       self.check_params(params)
     dtype = params.init_theta.dtype
     return FingerState(
@@ -604,7 +572,7 @@ class Finger:
 
   def fingertip(self, state: FingerState) -> jax.Array:
     """[3] fingertip site position (m), by `mjx.kinematics` (for plots)."""
-    model, data, _ = _mjx_model_and_data(self.timestep, _default_float())
+    model, data, _ = _mjx_model_and_data(self.timestep, default_float())
     site = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_SITE, TIP_SITE)
     data = mjx.kinematics(model, data.replace(qpos=self._qpos(state.theta.astype(data.qpos.dtype))))
     return data.site_xpos[site]
