@@ -33,7 +33,7 @@ Reported per variant (`<out>/cap_study.json`, a table on stdout):
   - the dictionary size per iteration (thesis 2493.8 at iteration 10);
   - compile and run seconds of the vmapped call, seconds per iteration, and the
     learning computation alone: the T fits of repetition 0 replayed on its final sample
-    buffer (`replay_fits`), unbatched, without the simulation — the analogue of the
+    buffer (`make_replay_fits`), unbatched, without the simulation — the analogue of the
     thesis's "entire computation time was 62.8 seconds" (the real hand's rollouts are not
     computation);
   - Fig. 5.11: a t-SNE map (scikit-learn) of the 32-D states of repetition 0's learning
@@ -62,7 +62,7 @@ or, by hand (what `restore_policy` does):
     from dpp_jax.checkpoint import Checkpointer, abstract_state, run_meta
     from dpp_jax.learners import kdpp
     from dpp_jax.train import TrainConfig, make_trainer
-    ckpt = Checkpointer("docs/results/hand/cap/policy_touch", max_to_keep=None)
+    ckpt = Checkpointer("docs/results/hand/cap/policy_touch", max_to_keep=None, read_only=True)
     meta = ckpt.read_meta()
     x = meta["extra"]
     env = envs_mjx.make_env("bottle_cap", touch=x["touch"])
@@ -75,12 +75,16 @@ or, by hand (what `restore_policy` does):
     trainer = make_trainer(env, learner, config, params)
     target = abstract_state(trainer, jax.random.PRNGKey(0), hparams.as_arrays())
     restored = ckpt.restore(target, run_meta(env, learner, config, hparams, **x))
+    obs = env.observe(params, env.reset(params, jax.random.PRNGKey(0)))               # the start state
     psi = learner.preferences(restored.state.learner_state, hparams.as_arrays(), obs)  # [625]
     action = jnp.argmax(psi)                                                          # greedy
 
-  python scripts/cap_study.py --small                         # CI size, ~1–2 min on 2 CPU cores
-  python scripts/cap_study.py --out docs/results/hand/cap     # the thesis size (5 + 5 reps)
-  python scripts/cap_study.py --reps 20 --out runs/cap_gpu    # GPU: more repetitions, same program
+The checkpoint holds the whole TrainState (the sample buffer, the [C, C] Gram matrix and
+Cholesky factor included: 0.14 GB on disk at C = 5000), so a run can also be continued.
+
+  python scripts/cap_study.py --small                         # CI size: ~70 s on 2 CPU cores
+  python scripts/cap_study.py --out docs/results/hand/cap     # thesis size (5 + 5 reps): 20 min on 2 CPU cores
+  python scripts/cap_study.py --reps 20 --out runs/cap_gpu    # GPU-sized: more seeds per vmapped call
 """
 
 from __future__ import annotations
@@ -186,9 +190,11 @@ def _step(env, params, state, action):
 
 @dataclasses.dataclass(frozen=True)
 class StepOnce:
-  """`env` with its `step` under one `jax.jit`: the same computation, but a program with
-  several rollouts (exploration, greedy test, the t-SNE rollouts) traces MJX's step once
-  instead of once per rollout (~10 s of tracing each on this CPU); XLA inlines the call."""
+  """`env` with its `step` under one `jax.jit` (a nested call, the same computation): a
+  program with several rollouts (exploration and greedy test; the t-SNE rollouts) then
+  traces MJX's step once instead of once per rollout, ~10 s of tracing each on this CPU.
+  Measured on the --small study: tracing 21 → 10 s and XLA compilation 37 → 20 s per
+  variant, the same run time."""
 
   env: Any
 
@@ -396,7 +402,7 @@ def restore_policy(directory: str) -> Policy:
   changed library default fails loudly (`CheckpointMismatchError`) instead of replaying
   another policy.
   """
-  ckpt = Checkpointer(directory, max_to_keep=None)
+  ckpt = Checkpointer(directory, max_to_keep=None, read_only=True)
   try:
     meta = ckpt.read_meta()
     extra = meta["extra"]
@@ -497,8 +503,8 @@ def print_table(rows: list[dict]) -> None:
         f"{'s/iter':>7} {'fit s':>6}   (thesis: 120° within 10 its, dict 2493.8, 62.8 s)")
   for row in rows:
     f = row["final_rotation_deg"]
-    print(f"{row['variant']:>8} {row['reps']:>4} {f['mean']:>6.1f} ± {f['std']:<5.1f} {row['success_ever_rate']:>5.2f} "
-          f"{row['dictionary_final']['mean']:>8.1f} {row['compile_s']:>9.1f} {row['run_s']:>8.1f} "
+    print(f"{row['variant']:>8} {row['reps']:>4} {f['mean']:>6.1f} ± {f['std']:<5.1f} "
+          f"{row['success_ever_rate']:>5.2f} {row['dictionary_final']['mean']:>8.1f} {row['compile_s']:>9.1f} {row['run_s']:>8.1f} "
           f"{row['seconds_per_iteration']:>7.2f} {row['fit_replay']['run_s']:>6.2f}")
 
 
