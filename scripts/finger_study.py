@@ -54,10 +54,10 @@ import numpy as np  # noqa: E402
 import envs_mjx  # noqa: E402
 from dpp_jax import features  # noqa: E402
 from dpp_jax.hparams import HParams  # noqa: E402
-from dpp_jax.learners.base import Learner  # noqa: E402
 from dpp_jax.learners.ludpp import ludpp  # noqa: E402
 from dpp_jax.sweep import make_sweep, select_run  # noqa: E402
 from dpp_jax.train import TrainConfig, make_train, rollout  # noqa: E402
+from linear_study import with_random_init  # noqa: E402  (scripts/ is on sys.path)
 
 THESIS = dict(active_percent=9.71, active_count=51606.17, converged_iteration=15,
               seconds_per_iteration=600.0, note="Xeon E5-2697 v2, Matlab, real hand (§4.3.3)")
@@ -68,18 +68,6 @@ def device_name() -> str:
   if d.platform == "cpu":
     return f"cpu:{platform.processor() or platform.machine()} x{os.cpu_count()}"
   return f"{d.platform}:{getattr(d, 'device_kind', '')}"
-
-
-def with_random_init(learner: Learner, scale: float) -> Learner:
-  """θ_0 ~ N(0, scale²) on every RBF; scale = 0 leaves θ_0 = 0."""
-  if scale == 0:
-    return learner
-
-  def init(key, hparams):
-    state = learner.init(key, hparams)
-    return state._replace(theta=scale * jax.random.normal(key, state.theta.shape, state.theta.dtype))
-
-  return learner._replace(init=init)
 
 
 def convergence(success: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
