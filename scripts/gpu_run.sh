@@ -37,6 +37,9 @@ for s in "$@"; do
     ch5_40) stage ch5_40 420 "${CH5[@]}" --dofs 40 --out /tmp/res/ch5_40 ;;
     ch5_20) stage ch5_20 330 "${CH5[@]}" --dofs 20 --out /tmp/res/ch5_20 ;;
     ch5_20_kdpp) stage ch5_20_kdpp 100 "${CH5[@]}" --dofs 20 --algos kdpp --out /tmp/res/ch5_20_kdpp ;;
+    ch5_20_rest) stage ch5_20_rest 330 "${CH5[@]}" --dofs 20 --algos klspe,klspi --out /tmp/res/ch5_20_rest ;;
+    ch5_40_klspi) stage ch5_40_klspi 560 "${CH5[@]}" --dofs 40 --algos klspi --out /tmp/res/ch5_40_klspi ;;
+    ch5_40_klspe) stage ch5_40_klspe 560 "${CH5[@]}" --dofs 40 --algos klspe --out /tmp/res/ch5_40_klspe ;;
     ch5_40_rest) stage ch5_40_rest 480 "${CH5[@]}" --dofs 40 --algos klspe,klspi --out /tmp/res/ch5_40_rest ;;
     bench_pref) stage bench_pref 40 python3 scripts/bench.py --dofs '' --pref-states 50000 --pref-capacity 1024,4096 \
                   --json /tmp/res/bench_gpu_pref.json ;;
