@@ -11,11 +11,16 @@ and PNG figures:
   eta   Fig. 5.5: KDPP at one n over η values, the grid × seeds as ONE vmapped call.
   tol   Figs. 5.6–5.7: KDPP at one n over TOL values, ONE vmapped call under one
         dictionary capacity; per-run dictionary sizes and the runs whose dictionary filled.
+  merge one dof study from several that ran disjoint seed ranges of the same cells
+        (--inputs DIR,DIR,...): a cell too big for one call (KLSPI at 40 DOF × 100 seeds
+        on one GPU) runs as --seeds 50 --seed-offset 0 and --seeds 50 --seed-offset 50,
+        and the merge recomputes every summary from the runs' metrics (runs_*.npz).
 
   python scripts/ch5_study.py dof --dofs 2,5,10,20,40 --algos kdpp,klspi,klspe --seeds 100
   python scripts/ch5_study.py eta --dof 5 --values 1e-4,1e-3,1e-2,1e-1,1 --seeds 10
   python scripts/ch5_study.py tol --dof 5 --values 0.005,0.01,0.025,0.05,0.1,0.2,0.5,1 --seeds 10
   python scripts/ch5_study.py all --small        # the CI-sized version of all three
+  python scripts/ch5_study.py merge --inputs out/a,out/b --out out/ab
 
 Settings come from a named preset (`--preset thesis|default`, dpp_jax/presets.py); every
 row records the device, wall time (compile included) and the settings it ran with.
@@ -208,9 +213,11 @@ def study_dof(args):
       trainer = make_trainer(env, learner, cfg)
       sweep = make_sweep(preset.hparams, seeds=range(args.seed_offset, args.seed_offset + args.seeds))
       states, metrics, timing = timed_sweep(trainer, sweep)
+      seeds = list(range(args.seed_offset, args.seed_offset + args.seeds))
       row = dict(base_row("dof", args, preset, cfg, env, learner, timing), label=f"{algo} {dof} DOF", algo=algo, dof=dof,
-                 **summarise_runs(metrics), curves=curves(metrics))
+                 seeds=seeds, **summarise_runs(metrics), curves=curves(metrics))
       rows.append(row)
+      save_runs(args.out, row, metrics)
       print_row(row)
       reward_groups[f"{dof} DOF"][algo] = row["curves"]
       traj_groups[f"{algo} {dof} DOF"] = greedy_trajectories(env, learner, cfg.steps, states, sweep.hparams,
@@ -226,6 +233,89 @@ def study_dof(args):
   plot_success(os.path.join(args.out, f"fig5_3_success_{tag}.png"), rows)
   plot_trajectories(os.path.join(args.out, f"fig5_3_trajectories_{tag}.png"), traj_groups, args.angles,
                     np.asarray(envs_mjx.reacher.TARGET))
+  return rows
+
+
+RUN_METRICS = ("test_reward", "success", "dictionary_size", "dictionary_full", "bellman_error", "nan")
+
+
+def runs_path(out: str, row: dict) -> str:
+  return os.path.join(out, f"runs_{row['algo']}_{row['dof']}dof.npz")
+
+
+def save_runs(out: str, row: dict, metrics):
+  """The per-run [S, T] metrics of a dof cell and its seeds (what `merge` needs)."""
+  arrays = {k: np.asarray(metrics[k]) for k in RUN_METRICS if k in metrics}
+  np.savez_compressed(runs_path(out, row), seeds=np.asarray(row["seeds"]), **arrays)
+
+
+def merge_rows(parts: list[tuple[dict, dict]]) -> tuple[dict, dict]:
+  """One dof row from rows of the same cell over disjoint seeds, each with its runs.
+
+  Args:
+    parts: [(row, runs)] with `runs` the arrays `save_runs` wrote.
+
+  Returns:
+    (row, metrics): the row with every summary and curve recomputed over all runs, the
+    seeds in order and the timings of each part (`seconds` and `run_s` their sums: the
+    calls ran one after another; `compile_s` their mean), and the merged [S, T] metrics.
+  """
+  rows = [row for row, _ in parts]
+  keys = ("algo", "dof", "preset", "angles", "kinematics", "iterations", "rollouts", "steps", "capacity", "hparams")
+  for row in rows[1:]:
+    differs = [k for k in keys if row.get(k) != rows[0].get(k)]
+    if differs:
+      raise ValueError(f"cannot merge {row['label']!r}: settings differ in {differs}")
+  seeds = [s for row in rows for s in row["seeds"]]
+  if len(set(seeds)) != len(seeds):
+    raise ValueError(f"cannot merge {rows[0]['label']!r}: the parts share seeds")
+  order = np.argsort(seeds)
+  metrics = {k: np.concatenate([runs[k] for _, runs in parts])[order] for k in parts[0][1] if k != "seeds"}
+  merged = {k: rows[0][k] for k in ("study", *keys, "label")}
+  merged.update(
+    device=sorted({row["device"] for row in rows}), seeds=sorted(seeds),
+    seconds=float(sum(row["seconds"] for row in rows)),
+    compile_s=None, run_s=None,
+    parts=[dict(seeds=[row["seeds"][0], row["seeds"][-1]], seconds=row["seconds"], compile_s=row["compile_s"],
+                run_s=row["run_s"], device=row["device"]) for row in rows],
+  )
+  if all(row["run_s"] is not None for row in rows):
+    merged["run_s"] = float(sum(row["run_s"] for row in rows))
+    merged["compile_s"] = float(np.mean([row["compile_s"] for row in rows]))
+  merged.update(summarise_runs(metrics), curves=curves(metrics))
+  return merged, metrics
+
+
+def study_merge(args):
+  """Merges dof studies over disjoint seeds (module docstring): `dof.json` and the figures
+  but Fig. 5.3's trajectories (they need the final states; the parts' own images stay)."""
+  if not args.inputs:
+    raise ValueError("merge needs --inputs DIR,DIR,... (dof study outputs with runs_*.npz)")
+  cells: dict[str, list] = {}
+  for directory in args.inputs.split(","):
+    with open(os.path.join(directory, "dof.json")) as f:
+      for row in json.load(f):
+        path = runs_path(directory, row)
+        if not os.path.exists(path):
+          raise ValueError(f"{path} is missing: merge needs the per-run metrics that dof studies now save")
+        with np.load(path) as runs:
+          cells.setdefault(row["label"], []).append((row, dict(runs)))
+  rows, groups = [], {}
+  for parts in cells.values():
+    row, metrics = merge_rows(parts)
+    rows.append(row)
+    print_row(row)
+    save_runs(args.out, row, metrics)
+    groups.setdefault(f"{row['dof']} DOF", {})[row["algo"]] = row["curves"]
+  write_json(os.path.join(args.out, "dof.json"), rows)
+  tag = f"{rows[0]['preset']}_{rows[0]['angles']}"
+  plot_panels(os.path.join(args.out, f"fig5_2_reward_{tag}.png"), groups, "test_reward", "test reward",
+              "Fig. 5.2: test reward (mean, 10–90%)", log=True, hline=-1.0)
+  plot_panels(os.path.join(args.out, f"fig5_4_dictionary_{tag}.png"), groups, "dictionary_size",
+              "dictionary size", "Fig. 5.4: dictionary size")
+  plot_panels(os.path.join(args.out, f"fig5_8_bellman_{tag}.png"), groups, "bellman_error",
+              "mean Bellman error (eq. 5.10)", "Fig. 5.8: Bellman error", log=True)
+  plot_success(os.path.join(args.out, f"fig5_3_success_{tag}.png"), rows)
   return rows
 
 
@@ -278,7 +368,7 @@ def study_grid(args, name: str, values: list[float]):
 
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("study", choices=("dof", "eta", "tol", "all"))
+  p.add_argument("study", choices=("dof", "eta", "tol", "all", "merge"))
   p.add_argument("--dofs", default=None, help="n values of the dof study (default 2,5,10,20,40; --small: 2,5)")
   p.add_argument("--algos", default="kdpp,klspi,klspe")
   p.add_argument("--dof", type=int, default=5, help="n for the eta and tol studies")
@@ -290,6 +380,7 @@ def main(argv=None):
   p.add_argument("--kinematics", default="mjx")
   p.add_argument("--iterations", type=int, default=None, help="override T")
   p.add_argument("--small", action="store_true", help="the CI-sized version (few seeds, short runs)")
+  p.add_argument("--inputs", default=None, help="merge: comma list of dof study output folders")
   p.add_argument("--out", default="docs/results/ch5")
   args = p.parse_args(argv)
   if args.small:  # the CI-sized defaults; explicit flags still win
@@ -299,6 +390,9 @@ def main(argv=None):
   args.dofs = args.dofs or "2,5,10,20,40"
   args.seeds = args.seeds or 10
   os.makedirs(args.out, exist_ok=True)
+  if args.study == "merge":
+    print(HEADER)
+    return {"dof": study_merge(args)}
   print(f"device {device_label()}; preset {args.preset}; angles {args.angles}")
   print(HEADER)
   results = {}

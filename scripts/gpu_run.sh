@@ -28,19 +28,23 @@ stage() {  # stage NAME DEFAULT_SECONDS COMMAND...
   mv "$OUT/live.txt" "/tmp/res/logs/$name.txt"
 }
 
-CH5=(python3 scripts/ch5_study.py dof --kinematics analytic --preset thesis --seeds "${SEEDS:-100}")
+# SEEDS / SEED_OFFSET split a cell over calls (ch5_study.py merge joins them); the
+# folders are suffixed with the offset so the parts do not overwrite each other.
+CH5=(python3 scripts/ch5_study.py dof --kinematics analytic --preset thesis --seeds "${SEEDS:-100}"
+     --seed-offset "${SEED_OFFSET:-0}")
+S=_s${SEED_OFFSET:-0}
 
 for s in "$@"; do
   case $s in
     bench40) stage bench40 100 python3 scripts/bench.py --dofs 40 --batch 1 --kinematics analytic \
                --pref-states 50000 --pref-capacity 1024,4096 --json /tmp/res/bench_gpu_40.json ;;
-    ch5_40) stage ch5_40 420 "${CH5[@]}" --dofs 40 --out /tmp/res/ch5_40 ;;
-    ch5_20) stage ch5_20 330 "${CH5[@]}" --dofs 20 --out /tmp/res/ch5_20 ;;
-    ch5_20_kdpp) stage ch5_20_kdpp 100 "${CH5[@]}" --dofs 20 --algos kdpp --out /tmp/res/ch5_20_kdpp ;;
-    ch5_20_rest) stage ch5_20_rest 330 "${CH5[@]}" --dofs 20 --algos klspe,klspi --out /tmp/res/ch5_20_rest ;;
-    ch5_40_klspi) stage ch5_40_klspi 560 "${CH5[@]}" --dofs 40 --algos klspi --out /tmp/res/ch5_40_klspi ;;
-    ch5_40_klspe) stage ch5_40_klspe 560 "${CH5[@]}" --dofs 40 --algos klspe --out /tmp/res/ch5_40_klspe ;;
-    ch5_40_rest) stage ch5_40_rest 480 "${CH5[@]}" --dofs 40 --algos klspe,klspi --out /tmp/res/ch5_40_rest ;;
+    ch5_40) stage ch5_40 420 "${CH5[@]}" --dofs 40 --out /tmp/res/ch5_40$S ;;
+    ch5_20) stage ch5_20 330 "${CH5[@]}" --dofs 20 --out /tmp/res/ch5_20$S ;;
+    ch5_20_kdpp) stage ch5_20_kdpp 100 "${CH5[@]}" --dofs 20 --algos kdpp --out /tmp/res/ch5_20_kdpp$S ;;
+    ch5_20_rest) stage ch5_20_rest 330 "${CH5[@]}" --dofs 20 --algos klspe,klspi --out /tmp/res/ch5_20_rest$S ;;
+    ch5_40_klspi) stage ch5_40_klspi 560 "${CH5[@]}" --dofs 40 --algos klspi --out /tmp/res/ch5_40_klspi$S ;;
+    ch5_40_klspe) stage ch5_40_klspe 560 "${CH5[@]}" --dofs 40 --algos klspe --out /tmp/res/ch5_40_klspe$S ;;
+    ch5_40_rest) stage ch5_40_rest 480 "${CH5[@]}" --dofs 40 --algos klspe,klspi --out /tmp/res/ch5_40_rest$S ;;
     bench_pref) stage bench_pref 40 python3 scripts/bench.py --dofs '' --pref-states 50000 --pref-capacity 1024,4096 \
                   --json /tmp/res/bench_gpu_pref.json ;;
     linear_bench) stage linear_bench 150 python3 scripts/linear_study.py bench --out /tmp/res/linear_bench \

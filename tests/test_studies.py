@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -54,3 +55,39 @@ def test_eta_study_small_writes_one_row_per_value(tmp_path, name):
   out, _ = run_study(tmp_path, name, "--dof", "2", "--values", "0.01,1")
   rows = json.loads((out / f"{name}.json").read_text())
   assert [r["value"] for r in rows] == [0.01, 1.0] and all(r["runs"] == 2 for r in rows)
+
+
+def test_dof_study_merges_disjoint_seed_ranges(tmp_path):
+  """Two calls over seeds {0, 1} and {2} merge into one 3-run row recomputed from the runs."""
+
+  def dof(out, seeds, offset):
+    cmd = [sys.executable, SCRIPT, "dof", "--small", "--dofs", "2", "--algos", "kdpp", "--kinematics", "analytic",
+           "--iterations", "3", "--seeds", str(seeds), "--seed-offset", str(offset), "--out", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+
+  a, b, merged = tmp_path / "a", tmp_path / "b", tmp_path / "ab"
+  dof(a, 2, 0)
+  dof(b, 1, 2)
+  merge = [sys.executable, SCRIPT, "merge", "--inputs", f"{b},{a}", "--out", str(merged)]
+  proc = subprocess.run(merge, capture_output=True, text=True, timeout=600, cwd=ROOT)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+
+  from dpp_jax.results import summarise_runs
+
+  [row] = json.loads((merged / "dof.json").read_text())
+  runs = {p: np.load(p / "runs_kdpp_2dof.npz") for p in (a, b, merged)}
+  assert row["runs"] == 3 and row["seeds"] == [0, 1, 2]
+  assert runs[merged]["seeds"].tolist() == [0, 1, 2]
+  for k in ("test_reward", "success", "dictionary_size", "bellman_error"):
+    np.testing.assert_array_equal(runs[merged][k], np.concatenate([runs[a][k], runs[b][k]]), err_msg=k)
+  expected = summarise_runs({k: runs[merged][k] for k in runs[merged].files})
+  assert {k: row[k] for k in expected} == expected
+  np.testing.assert_allclose(row["curves"]["test_reward"]["mean"], runs[merged]["test_reward"].mean(0))
+  parts = [json.loads((p / "dof.json").read_text())[0] for p in (a, b)]
+  assert row["seconds"] == pytest.approx(sum(p["seconds"] for p in parts))
+  assert (merged / "fig5_2_reward_thesis_relative.png").stat().st_size > 1000
+
+  same = subprocess.run([sys.executable, SCRIPT, "merge", "--inputs", f"{a},{a}", "--out", str(tmp_path / "aa")],
+                        capture_output=True, text=True, timeout=600, cwd=ROOT)
+  assert same.returncode != 0 and "share seeds" in same.stderr
