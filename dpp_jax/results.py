@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import platform
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -18,6 +19,17 @@ LEADING_COLUMNS = (
   "bellman_error",
   "seconds",
 )
+
+
+def device_name() -> str:
+  """The device results are recorded on: ``"gpu:NVIDIA H100 80GB HBM3 x1"`` (kind, device
+  count) or ``"cpu:x86_64 x2"`` (processor, cores)."""
+  import jax  # host-side module: jax only when asked
+
+  device = jax.devices()[0]
+  if device.platform == "cpu":
+    return f"cpu:{platform.processor() or platform.machine()} x{os.cpu_count()}"
+  return f"{device.platform}:{getattr(device, 'device_kind', '')} x{jax.device_count()}"
 
 
 def metrics_rows(metrics: Mapping[str, np.ndarray], seeds: Sequence[int], hparams: Mapping[str, np.ndarray], seconds: np.ndarray):

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import time
 
 from dpp_jax._xla_flags import apply_cpu_xla_flags
@@ -32,12 +31,8 @@ from dpp_jax.learners import kdpp  # noqa: E402
 from dpp_jax.presets import thesis_preset  # noqa: E402
 from dpp_jax.sweep import make_sweep  # noqa: E402
 from dpp_jax.train import make_train  # noqa: E402
+from dpp_jax.results import device_name  # noqa: E402
 import dataclasses  # noqa: E402
-
-
-def device_name() -> str:
-  d = jax.devices()[0]
-  return f"{d.platform}:{getattr(d, 'device_kind', '')}" if d.platform != "cpu" else f"cpu:{platform.processor() or platform.machine()} x{jax.local_device_count()}"
 
 
 def bench_train(dof: int, batch: int, iterations: int | None, kinematics: str, capacity: int | None):

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import time
 
 from dpp_jax._xla_flags import apply_cpu_xla_flags
@@ -30,13 +29,7 @@ import numpy as np  # noqa: E402
 
 import envs_mjx  # noqa: E402
 from envs_mjx import finger as finger_module  # noqa: E402
-
-
-def device_name() -> str:
-  d = jax.devices()[0]
-  if d.platform == "cpu":
-    return f"cpu:{platform.processor() or platform.machine()} x{jax.local_device_count()}"
-  return f"{d.platform}:{getattr(d, 'device_kind', '')}"
+from dpp_jax.results import device_name  # noqa: E402
 
 
 def make_rollouts(env, steps: int):

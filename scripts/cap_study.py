@@ -94,7 +94,6 @@ import dataclasses
 import functools
 import math
 import os
-import platform
 import shutil
 import time
 from typing import Any, NamedTuple
@@ -114,7 +113,7 @@ from dpp_jax.checkpoint import Checkpointer, abstract_state, run_meta  # noqa: E
 from dpp_jax.hparams import HParams  # noqa: E402
 from dpp_jax.learners import kdpp  # noqa: E402
 from dpp_jax.presets import get_preset  # noqa: E402
-from dpp_jax.results import write_json  # noqa: E402
+from dpp_jax.results import device_name, write_json  # noqa: E402
 from dpp_jax.sweep import make_sweep, select_run  # noqa: E402
 from dpp_jax.train import TrainConfig, make_trainer, rollout  # noqa: E402
 
@@ -153,13 +152,6 @@ class Policy(NamedTuple):
 
 
 # ----------------------------------------------------------------------------- setup
-
-
-def device_name() -> str:
-  d = jax.devices()[0]
-  if d.platform == "cpu":
-    return f"cpu:{platform.processor() or platform.machine()} x{os.cpu_count()}"
-  return f"{d.platform}:{getattr(d, 'device_kind', '')}"
 
 
 def thesis_hparams(args) -> HParams:

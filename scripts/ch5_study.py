@@ -44,16 +44,11 @@ import numpy as np  # noqa: E402
 import envs_mjx  # noqa: E402
 from dpp_jax.learners import make_learner  # noqa: E402
 from dpp_jax.presets import get_preset  # noqa: E402
-from dpp_jax.results import summarise_runs, write_json  # noqa: E402
-from dpp_jax.sweep import make_sweep, run_sweep, select_run  # noqa: E402
+from dpp_jax.results import device_name, summarise_runs, write_json  # noqa: E402
+from dpp_jax.sweep import make_sweep, run_sweep  # noqa: E402
 from dpp_jax.train import make_trainer, rollout  # noqa: E402
 
 SMALL = dict(dofs="2,5", seeds=3, iterations=6, values_eta="0.001,0.01,0.1", values_tol="0.05,0.2,1")
-
-
-def device_label() -> str:
-  d = jax.devices()[0]
-  return f"{d.platform}:{getattr(d, 'device_kind', '')} x{jax.device_count()}"
 
 
 def learner_kwargs(algo: str, preset) -> dict:
@@ -198,7 +193,7 @@ HEADER = f"{'run group':>22} {'runs':>4} {'ever':>5} {'final':>5} {'first':>6} {
 
 
 def base_row(study, args, preset, cfg, env, learner, timing):
-  return dict(study=study, preset=args.preset, angles=args.angles, kinematics=args.kinematics, device=device_label(),
+  return dict(study=study, preset=args.preset, angles=args.angles, kinematics=args.kinematics, device=device_name(),
               **timing, iterations=cfg.iterations, rollouts=cfg.rollouts, steps=cfg.steps,
               capacity=getattr(learner.config, "capacity", None), env=env.spec.name,
               hparams={k: float(v) for k, v in preset.hparams._asdict().items()})
@@ -393,7 +388,7 @@ def main(argv=None):
   if args.study == "merge":
     print(HEADER)
     return {"dof": study_merge(args)}
-  print(f"device {device_label()}; preset {args.preset}; angles {args.angles}")
+  print(f"device {device_name()}; preset {args.preset}; angles {args.angles}")
   print(HEADER)
   results = {}
   if args.study in ("dof", "all"):

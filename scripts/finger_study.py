@@ -40,7 +40,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 
 from dpp_jax._xla_flags import apply_cpu_xla_flags
@@ -57,17 +56,11 @@ from dpp_jax.hparams import HParams  # noqa: E402
 from dpp_jax.learners.ludpp import ludpp  # noqa: E402
 from dpp_jax.sweep import make_sweep, select_run  # noqa: E402
 from dpp_jax.train import TrainConfig, make_train, rollout  # noqa: E402
+from dpp_jax.results import device_name  # noqa: E402
 from linear_study import with_random_init  # noqa: E402  (scripts/ is on sys.path)
 
 THESIS = dict(active_percent=9.71, active_count=51606.17, converged_iteration=15,
               seconds_per_iteration=600.0, note="Xeon E5-2697 v2, Matlab, real hand (§4.3.3)")
-
-
-def device_name() -> str:
-  d = jax.devices()[0]
-  if d.platform == "cpu":
-    return f"cpu:{platform.processor() or platform.machine()} x{os.cpu_count()}"
-  return f"{d.platform}:{getattr(d, 'device_kind', '')}"
 
 
 def convergence(success: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -75,7 +75,7 @@ from dpp_jax.hparams import HParams, check_positive_int  # noqa: E402
 from dpp_jax.learners.base import Learner  # noqa: E402
 from dpp_jax.learners.linear import lspi, sadpp  # noqa: E402
 from dpp_jax.learners.ludpp import ludpp, lulspi  # noqa: E402
-from dpp_jax.results import summarise_runs, write_json  # noqa: E402
+from dpp_jax.results import device_name, summarise_runs, write_json  # noqa: E402
 from dpp_jax.sweep import make_sweep, run_sweep  # noqa: E402
 from dpp_jax.train import TrainConfig, make_trainer, rollout  # noqa: E402
 
@@ -106,11 +106,6 @@ SMALL = {
 FIG4_6_ALGOS = {2: "sadpp,lspi,ludpp@1,ludpp@10,ludpp@50,ludpp@100,lulspi@1,lulspi@10,lulspi@50,lulspi@100",
                 3: "sadpp,lspi,ludpp@1,ludpp@10,ludpp@100,ludpp@1000,lulspi@1,lulspi@10,lulspi@100,lulspi@1000",
                 4: "sadpp-dual,ludpp@1,ludpp@10,ludpp@100,ludpp@1000,lulspi@1,lulspi@10,lulspi@100,lulspi@1000"}
-
-
-def device_label() -> str:
-  d = jax.devices()[0]
-  return f"{d.platform}:{getattr(d, 'device_kind', '')} x{jax.device_count()}"
 
 
 # Building blocks --------------------------------------------------------------------------
@@ -324,7 +319,7 @@ def print_row(row: dict):
 
 def base_row(study, label, algo: AlgoSpec, learner, env, grid, cfg, hparams, args, seconds, test_steps):
   return dict(study=study, label=label, algo=algo.label, family=algo.family, env=env.spec.name, rbfs=grid.size,
-              grid=list(grid.shape), device=device_label(), seconds=seconds, iterations=cfg.iterations,
+              grid=list(grid.shape), device=device_name(), seconds=seconds, iterations=cfg.iterations,
               rollouts=cfg.rollouts, steps=cfg.steps, test_steps=test_steps, reps=args.reps,
               active_capacity=getattr(learner.config, "capacity", None) if algo.local else None,
               targets=learner.config.targets if algo.local else None,
@@ -681,7 +676,7 @@ def study_bench(args):
   rows = []
   print(f"{'case':>16} {'algo':>12} {'M':>7} {'cap':>6} {'N end':>6} {'s/iter':>8} {'compile':>8} {'peak MiB':>9}")
   for name, env, grid, cfg, algo in plans:
-    row = dict(case=name, device=device_label(), rollouts=cfg.rollouts, steps=cfg.steps,
+    row = dict(case=name, device=device_name(), rollouts=cfg.rollouts, steps=cfg.steps,
                **bench_one(env, grid, algo, cfg, hparams, args.max_active, timed))
     rows.append(row)
     peak = row.get("peak_estimate")
@@ -755,7 +750,7 @@ def main(argv=None):
     if getattr(args, name) is not None:
       check_positive_int(name, getattr(args, name))
   os.makedirs(args.out, exist_ok=True)
-  print(f"device {device_label()}; study {args.study}{' (small)' if args.small else ''}")
+  print(f"device {device_name()}; study {args.study}{' (small)' if args.small else ''}")
   if args.study == "bench":
     return study_bench(args)
   print(HEADER)
