@@ -159,3 +159,60 @@ def plot_learning_curves(path: str, metrics: Mapping[str, np.ndarray], labels: S
   fig.tight_layout()
   fig.savefig(path, dpi=110)
   plt.close(fig)
+
+
+def band_curves(metrics: Mapping[str, np.ndarray], names: Sequence[str], index=None) -> dict:
+  """Mean, 10% and 90% per iteration over runs of each [B, T] metric in `names` present
+  (NaN-aware), over the runs `index` (all when None): what `plot_band_panels` draws."""
+  out = {}
+  for name in names:
+    if name not in metrics:
+      continue
+    x = np.asarray(metrics[name], np.float64)
+    if index is not None:
+      x = x[index]
+    lo, hi = np.nanpercentile(x, [10, 90], axis=0)
+    out[name] = dict(mean=np.nanmean(x, axis=0).tolist(), p10=lo.tolist(), p90=hi.tolist())
+  return out
+
+
+def pyplot():
+  """matplotlib.pyplot on the Agg backend (no display needed)."""
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  return plt
+
+
+def plot_band_panels(path: str, panels: Mapping[str, Mapping[str, dict]], metric: str, ylabel: str, title: str,
+                     log: bool = False, hline: float | None = None, scale: float = 1.0, first_iteration: int = 0,
+                     panel_width: float = 3.6) -> None:
+  """One panel per key of `panels` (key -> {line label -> `band_curves` dict}): the mean
+  line and the 10–90% band of `metric`, scaled by `scale`, iterations numbered from
+  `first_iteration`; symlog y when `log`, a dashed line at `hline`."""
+  plt = pyplot()
+  keys = list(panels)
+  fig, axes = plt.subplots(1, len(keys), figsize=(panel_width * len(keys), 3.2), squeeze=False)
+  for ax, key in zip(axes[0], keys):
+    for label, c in panels[key].items():
+      if metric not in c:
+        continue
+      mean, lo, hi = (scale * np.asarray(c[metric][k]) for k in ("mean", "p10", "p90"))
+      it = np.arange(first_iteration, first_iteration + len(mean))
+      line, = ax.plot(it, mean, label=label)
+      ax.fill_between(it, lo, hi, alpha=0.2, color=line.get_color())
+    if log:
+      ax.set_yscale("symlog", linthresh=1.0)
+    if hline is not None:
+      ax.axhline(hline, color="k", lw=0.8, ls="--")
+    ax.set_title(str(key), fontsize=9)
+    ax.set_xlabel("iteration")
+    if ax.get_legend_handles_labels()[0]:
+      ax.legend(fontsize=7)
+  axes[0][0].set_ylabel(ylabel)
+  fig.suptitle(title, fontsize=10)
+  fig.tight_layout()
+  fig.savefig(path, dpi=110)
+  plt.close(fig)

@@ -113,7 +113,7 @@ from dpp_jax.checkpoint import Checkpointer, abstract_state, run_meta  # noqa: E
 from dpp_jax.hparams import HParams  # noqa: E402
 from dpp_jax.learners import kdpp  # noqa: E402
 from dpp_jax.presets import get_preset  # noqa: E402
-from dpp_jax.results import device_name, write_json  # noqa: E402
+from dpp_jax.results import device_name, pyplot, write_json  # noqa: E402
 from dpp_jax.sweep import make_sweep, select_run  # noqa: E402
 from dpp_jax.train import TrainConfig, make_trainer, rollout  # noqa: E402
 
@@ -503,18 +503,9 @@ def print_table(rows: list[dict]) -> None:
 # ----------------------------------------------------------------------------- figures
 
 
-def _plt():
-  import matplotlib
-
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
-
-  return plt
-
-
 def plot_curves(path: str, rows: list[dict], curve: str, ylabel: str, title: str, hline=None, hlabel=None):
   """Fig. 5.10-style: mean ± std over repetitions per iteration, one line per variant."""
-  plt = _plt()
+  plt = pyplot()
   fig, ax = plt.subplots(figsize=(5.4, 3.6))
   for row in rows:
     c = row["curves"][curve]
@@ -558,7 +549,7 @@ def tsne_points(variant: Variant, buffer_obs: np.ndarray, paths: np.ndarray, cou
 def plot_tsne(path: str, xy: np.ndarray, value: np.ndarray, iteration: np.ndarray, is_path: np.ndarray,
               path_len: int, arrows: tuple, title: str) -> str:
   """Fig. 5.11: the embedded states coloured by V, test rollouts of `arrows` as arrows."""
-  plt = _plt()
+  plt = pyplot()
   fig, axes = plt.subplots(1, 2, figsize=(11, 4.6))
   lo, hi = np.percentile(value, [2, 98])
   sc = axes[0].scatter(xy[:, 0], xy[:, 1], c=value, s=6, cmap="coolwarm", vmin=lo, vmax=hi)

@@ -44,7 +44,7 @@ import numpy as np  # noqa: E402
 import envs_mjx  # noqa: E402
 from dpp_jax.learners import make_learner  # noqa: E402
 from dpp_jax.presets import get_preset  # noqa: E402
-from dpp_jax.results import device_name, summarise_runs, write_json  # noqa: E402
+from dpp_jax.results import band_curves, device_name, plot_band_panels, pyplot, summarise_runs, write_json  # noqa: E402
 from dpp_jax.sweep import make_sweep, run_sweep  # noqa: E402
 from dpp_jax.train import make_trainer, rollout  # noqa: E402
 
@@ -109,56 +109,17 @@ def arm_points(theta: np.ndarray, angles: str) -> np.ndarray:
 
 def curves(metrics, index=None) -> dict:
   """Mean, 10% and 90% per iteration of the plotted metrics, over runs `index`."""
-  out = {}
-  for name in ("test_reward", "success", "dictionary_size", "bellman_error"):
-    if name not in metrics:
-      continue
-    x = np.asarray(metrics[name], np.float64)
-    if index is not None:
-      x = x[index]
-    lo, hi = np.nanpercentile(x, [10, 90], axis=0)
-    out[name] = dict(mean=np.nanmean(x, axis=0).tolist(), p10=lo.tolist(), p90=hi.tolist())
-  return out
-
-
-def _plt():
-  import matplotlib
-
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
-
-  return plt
+  return band_curves(metrics, ("test_reward", "success", "dictionary_size", "bellman_error"), index)
 
 
 def plot_panels(path: str, groups: dict, metric: str, ylabel: str, title: str, log: bool = False, hline=None):
   """One panel per key of `groups` (key -> {label -> curve dict}), mean and 10–90% band."""
-  plt = _plt()
-  keys = list(groups)
-  fig, axes = plt.subplots(1, len(keys), figsize=(3.6 * len(keys), 3.2), squeeze=False)
-  for ax, key in zip(axes[0], keys):
-    for label, c in groups[key].items():
-      if metric not in c:
-        continue
-      it = np.arange(len(c[metric]["mean"]))
-      line, = ax.plot(it, c[metric]["mean"], label=label)
-      ax.fill_between(it, c[metric]["p10"], c[metric]["p90"], alpha=0.2, color=line.get_color())
-    if log:
-      ax.set_yscale("symlog", linthresh=1.0)
-    if hline is not None:
-      ax.axhline(hline, color="k", lw=0.8, ls="--")
-    ax.set_title(str(key), fontsize=9)
-    ax.set_xlabel("iteration")
-  axes[0][0].set_ylabel(ylabel)
-  axes[0][-1].legend(fontsize=7)
-  fig.suptitle(title, fontsize=10)
-  fig.tight_layout()
-  fig.savefig(path, dpi=110)
-  plt.close(fig)
+  plot_band_panels(path, groups, metric, ylabel, title, log=log, hline=hline)
 
 
 def plot_trajectories(path: str, trajectories: dict, angles: str, target):
   """Fig. 5.3's image: end-effector paths and final arm poses of greedy policies."""
-  plt = _plt()
+  plt = pyplot()
   keys = list(trajectories)
   fig, axes = plt.subplots(1, len(keys), figsize=(3.2 * len(keys), 3.2), squeeze=False)
   for ax, key in zip(axes[0], keys):
@@ -315,7 +276,7 @@ def study_merge(args):
 
 
 def plot_success(path: str, rows):
-  plt = _plt()
+  plt = pyplot()
   algos = list(dict.fromkeys(r["algo"] for r in rows))
   dofs = list(dict.fromkeys(r["dof"] for r in rows))
   fig, ax = plt.subplots(figsize=(5, 3.2))

@@ -75,7 +75,7 @@ from dpp_jax.hparams import HParams, check_positive_int  # noqa: E402
 from dpp_jax.learners.base import Learner  # noqa: E402
 from dpp_jax.learners.linear import lspi, sadpp  # noqa: E402
 from dpp_jax.learners.ludpp import ludpp, lulspi  # noqa: E402
-from dpp_jax.results import device_name, summarise_runs, write_json  # noqa: E402
+from dpp_jax.results import band_curves, device_name, plot_band_panels, pyplot, summarise_runs, write_json  # noqa: E402
 from dpp_jax.sweep import make_sweep, run_sweep  # noqa: E402
 from dpp_jax.train import TrainConfig, make_trainer, rollout  # noqa: E402
 
@@ -273,14 +273,7 @@ def split_by_grid(metrics, sweep, grid: dict):
 
 def curves(metrics, names=("test_reward", "success", "active_fraction", "bellman_error")) -> dict:
   """Mean, 10% and 90% per iteration over the runs of each metric present."""
-  out = {}
-  for name in names:
-    if name not in metrics:
-      continue
-    x = np.asarray(metrics[name], np.float64)
-    lo, hi = np.nanpercentile(x, [10, 90], axis=0)
-    out[name] = dict(mean=np.nanmean(x, axis=0).tolist(), p10=lo.tolist(), p90=hi.tolist())
-  return out
+  return band_curves(metrics, names)
 
 
 def summarise(metrics, tail: int = 5) -> dict:
@@ -330,41 +323,10 @@ def base_row(study, label, algo: AlgoSpec, learner, env, grid, cfg, hparams, arg
 # Plots ------------------------------------------------------------------------------------
 
 
-def _plt():
-  import matplotlib
-
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
-
-  return plt
-
-
 def plot_panels(path, panels: dict, metric: str, ylabel: str, title: str, log=False, hline=None, scale=1.0):
   """One panel per key (key -> {line label -> curves}); mean line and 10–90% band."""
-  plt = _plt()
-  keys = list(panels)
-  fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.3), squeeze=False)
-  for ax, key in zip(axes[0], keys):
-    for label, c in panels[key].items():
-      if metric not in c:
-        continue
-      mean, lo, hi = (scale * np.asarray(c[metric][k]) for k in ("mean", "p10", "p90"))
-      it = np.arange(1, len(mean) + 1)
-      line, = ax.plot(it, mean, label=label)
-      ax.fill_between(it, lo, hi, alpha=0.15, color=line.get_color())
-    if log:
-      ax.set_yscale("symlog", linthresh=1.0)
-    if hline is not None:
-      ax.axhline(hline, color="k", lw=0.8, ls="--")
-    ax.set_title(str(key), fontsize=9)
-    ax.set_xlabel("iteration")
-    if ax.get_legend_handles_labels()[0]:
-      ax.legend(fontsize=7)
-  axes[0][0].set_ylabel(ylabel)
-  fig.suptitle(title, fontsize=10)
-  fig.tight_layout()
-  fig.savefig(path, dpi=110)
-  plt.close(fig)
+  plot_band_panels(path, panels, metric, ylabel, title, log=log, hline=hline, scale=scale, first_iteration=1,
+                   panel_width=4.2)
 
 
 def value_and_policy_maps(learner: Learner, state, hparams, family: str, points: int):
@@ -387,7 +349,7 @@ def value_and_policy_maps(learner: Learner, state, hparams, family: str, points:
 
 def plot_maps(path_value, path_policy, maps: dict, torques):
   """Figs. 3.3 (V) and 3.4 (greedy action: red/green/blue = −1/0/+1 for three torques)."""
-  plt = _plt()
+  plt = pyplot()
   from matplotlib.colors import ListedColormap
 
   keys = list(maps)
@@ -416,7 +378,7 @@ def plot_maps(path_value, path_policy, maps: dict, torques):
 
 
 def plot_final_vs_length(path, rows):
-  plt = _plt()
+  plt = pyplot()
   fig, ax = plt.subplots(figsize=(4.8, 3.3))
   for algo in dict.fromkeys(r["algo"] for r in rows):
     sel = [r for r in rows if r["algo"] == algo]

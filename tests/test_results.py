@@ -1,0 +1,37 @@
+"""Host-side result helpers: the run summaries and the band curves the study figures draw."""
+
+import numpy as np
+
+from dpp_jax.results import band_curves, device_name, plot_band_panels, summarise_runs
+
+
+def test_band_curves_match_numpy_percentiles_and_skip_nan():
+  rng = np.random.default_rng(0)
+  reward = rng.normal(size=(7, 4))
+  reward[2, 1] = np.nan
+  out = band_curves({"test_reward": reward, "other": reward}, ("test_reward", "missing"))
+  assert set(out) == {"test_reward"}
+  column = np.delete(reward[:, 1], 2)
+  assert out["test_reward"]["mean"][1] == np.mean(column)
+  assert out["test_reward"]["p10"][1] == np.percentile(column, 10)
+  assert out["test_reward"]["p90"][3] == np.percentile(reward[:, 3], 90)
+  picked = band_curves({"test_reward": reward}, ("test_reward",), index=[0, 3])
+  np.testing.assert_allclose(picked["test_reward"]["mean"], reward[[0, 3]].mean(0))
+
+
+def test_summarise_runs_counts_success_and_first_iteration():
+  success = np.array([[0, 1, 1], [0, 0, 0], [1, 0, 1]], bool)
+  out = summarise_runs({"success": success, "test_reward": -np.arange(9.0).reshape(3, 3)})
+  assert out["runs"] == 3 and out["success_ever"] == 2 / 3 and out["success_final"] == 2 / 3
+  assert out["first_success_mean"] == 0.5  # runs 0 and 2: iterations 1 and 0
+
+
+def test_plot_band_panels_writes_a_png(tmp_path):
+  curves = band_curves({"test_reward": np.ones((3, 5))}, ("test_reward",))
+  path = tmp_path / "panels.png"
+  plot_band_panels(str(path), {"a": {"x": curves}, "b": {"y": curves}}, "test_reward", "r", "t", log=True, hline=-1)
+  assert path.stat().st_size > 1000
+
+
+def test_device_name_names_the_platform():
+  assert device_name().split(":")[0] in ("cpu", "gpu", "cuda", "tpu")
