@@ -1,4 +1,4 @@
-"""LUDPP on the PAM-driven Shadow hand finger (thesis §4.3.3, Figs. 4.11–4.13) as one vmapped call.
+"""LUDPP (or exact SADPP) on the PAM-driven Shadow hand finger (thesis §4.3.3, Figs. 4.11–4.13) as one vmapped call.
 
 Thesis setting: state s = [θ_a, θ̇_a, P_a1, P_a2, θ_b, θ̇_b, P_b1, P_b2], 81 valve actions,
 3 RBFs per state–action dimension (3^12 = 531441 RBFs, `features.default_grid(spec,
@@ -31,7 +31,13 @@ and first iteration from which every later test succeeds), the fraction of RBFs 
 after compilation, divided by T), and a Fig. 4.13-style plot of one learned policy's
 valve commands, pressures and joint angles.
 
+``--algo sadpp-dual`` runs full SADPP on the same 3^12 grid instead (the global update
+of every one of the 531441 weights that §4.3 calls intractable): the exact dual form of
+`dpp_jax.learners.linear` (an N × N separable sample Gram, N ≤ T·I·J = 5000), so every
+RBF is updated every iteration (active fraction 1). It is what LUDPP approximates.
+
   python scripts/finger_study.py --small                        # CPU: 18 min on 2 shared cores
+  python scripts/finger_study.py --algo sadpp-dual              # full SADPP, 3^12 RBFs (CPU: minutes)
   python scripts/finger_study.py --sequential --capacity 98304   # thesis P_NNS = 500: H200
 """
 
@@ -53,6 +59,7 @@ import numpy as np  # noqa: E402
 import envs_mjx  # noqa: E402
 from dpp_jax import features  # noqa: E402
 from dpp_jax.hparams import HParams  # noqa: E402
+from dpp_jax.learners.linear import sadpp  # noqa: E402
 from dpp_jax.learners.ludpp import ludpp  # noqa: E402
 from dpp_jax.sweep import make_sweep, select_run  # noqa: E402
 from dpp_jax.train import TrainConfig, make_train, rollout  # noqa: E402
@@ -99,7 +106,7 @@ def greedy_trajectory(env, learner, learner_state, hparams, steps: int) -> dict:
               valves=env.spec.action_table[np.asarray(traj.action)])
 
 
-def plot(out: str, metrics: dict, traj: dict, spec, tag: str) -> list[str]:
+def plot(out: str, metrics: dict, traj: dict, spec, tag: str, algo: str = "LUDPP") -> list[str]:
   """Fig. 4.11 (learning curve ± std, fraction of RBFs updated) and Fig. 4.13."""
   import matplotlib
 
@@ -114,7 +121,7 @@ def plot(out: str, metrics: dict, traj: dict, spec, tag: str) -> list[str]:
   axes[0].plot(its, mean, "o-", label="mean test reward")
   axes[0].fill_between(its, mean - std, mean + std, alpha=0.25, label="± std")
   axes[0].axhline(spec.success_threshold, color="k", ls="--", lw=1, label="success −100")
-  axes[0].set(xlabel="iteration", ylabel="reward of the last test state", title=f"LUDPP, finger ({tag})")
+  axes[0].set(xlabel="iteration", ylabel="reward of the last test state", title=f"{algo}, finger ({tag})")
   axes[0].legend(fontsize=8)
   frac = 100 * np.asarray(metrics["active_fraction"])
   axes[1].plot(its, frac.mean(0), "o-", label="active (this run)")
@@ -170,6 +177,8 @@ def plot_policy(out: str, traj: dict, tag: str) -> str:
 
 def main():
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--algo", choices=("ludpp", "sadpp-dual"), default="ludpp",
+                 help="LUDPP (the thesis's) or full SADPP in exact dual form on the same grid")
   p.add_argument("--small", action="store_true", help="CPU size: P_NNS = 10 (capacity 2500)")
   p.add_argument("--reps", type=int, default=5)
   p.add_argument("--iterations", type=int, default=20)
@@ -197,23 +206,31 @@ def main():
                       "for scripts/render_hand.py --checkpoint")
   args = p.parse_args()
 
-  num_nearest = args.num_nearest or (10 if args.small else 500)
-  tag = f"p{num_nearest}" + ("_small" if args.small else "")
   env = envs_mjx.make_env("finger")
   spec = env.spec
   grid = features.default_grid(spec, per_state_dim=args.per_dim)
   cfg = TrainConfig(iterations=args.iterations, rollouts=args.rollouts, steps=args.steps)
-  capacity = args.capacity or min(grid.size, cfg.samples_per_iteration * num_nearest)
-  solver = args.solver
-  if solver == "auto":
-    solver = "dual" if capacity > cfg.buffer_capacity else "primal"
-  learner = with_random_init(ludpp(spec, grid=grid, num_nearest=num_nearest, capacity=capacity, solver=solver,
-                                   block=args.block), args.theta0_scale)
+  if args.algo == "sadpp-dual":
+    if args.theta0_scale:
+      p.error("--theta0-scale must be 0 with --algo sadpp-dual (θ = Φᵀα lives in the samples' span)")
+    num_nearest, capacity, solver = None, cfg.buffer_capacity, "dual"
+    tag = "sadpp_dual"
+    learner = sadpp(spec, grid=grid, solver="dual", capacity=capacity)
+    sizes = f"every RBF updated, dual capacity {capacity} samples"
+  else:
+    num_nearest = args.num_nearest or (10 if args.small else 500)
+    tag = f"p{num_nearest}" + ("_small" if args.small else "")
+    capacity = args.capacity or min(grid.size, cfg.samples_per_iteration * num_nearest)
+    solver = args.solver
+    if solver == "auto":
+      solver = "dual" if capacity > cfg.buffer_capacity else "primal"
+    learner = with_random_init(ludpp(spec, grid=grid, num_nearest=num_nearest, capacity=capacity, solver=solver,
+                                     block=args.block), args.theta0_scale)
+    sizes = f"P_NNS {num_nearest}, capacity {capacity} ({solver} solve)"
   hparams = HParams(eta=args.eta, eta_explore=args.eta_explore, gamma=args.gamma, sigma=args.sigma)
   sweep = make_sweep(hparams, seeds=range(args.seed, args.seed + args.reps))
-  print(f"device {device_name()}, jax {jax.__version__}; grid {grid.shape} = {grid.size} RBFs, "
-        f"P_NNS {num_nearest}, capacity {capacity} ({solver} solve), {args.reps} reps × {cfg.iterations} iterations × "
-        f"{cfg.rollouts}×{cfg.steps} samples", flush=True)
+  print(f"device {device_name()}, jax {jax.__version__}; {args.algo}; grid {grid.shape} = {grid.size} RBFs, "
+        f"{sizes}, {args.reps} reps × {cfg.iterations} iterations × {cfg.rollouts}×{cfg.steps} samples", flush=True)
 
   chunk = 1 if args.sequential else args.reps
   fn = jax.jit(jax.vmap(make_train(env, learner, cfg)))
@@ -228,6 +245,10 @@ def main():
     states, metrics = jax.block_until_ready(compiled(part(sweep.keys, i), part(sweep.hparams, i)))
     run_s += time.perf_counter() - t0
     metrics = {k: np.asarray(v) for k, v in metrics.items()}
+    if "active_count" not in metrics:  # a global update (SADPP) refits every weight
+      shape = metrics["test_reward"].shape
+      metrics.update(active_count=np.full(shape, grid.size), active_fraction=np.ones(shape),
+                     active_full=np.zeros(shape, bool))
     if args.proxy_nearest:
       metrics["proxy_count"] = proxy_active_counts(grid, states.buffer, cfg.iterations,
                                                    cfg.samples_per_iteration,
@@ -267,7 +288,7 @@ def report(args, env, learner, grid, cfg, metrics, learner_state, hparams0, num_
   first, stable = convergence(success)
   reward = metrics["test_reward"]
   summary = dict(
-    device=device_name(), jax=jax.__version__, grid_size=grid.size, num_nearest=num_nearest,
+    device=device_name(), jax=jax.__version__, algo=args.algo, grid_size=grid.size, num_nearest=num_nearest,
     capacity=capacity, solver=learner.config.solver, reps=reps, iterations=cfg.iterations, rollouts=cfg.rollouts,
     steps=cfg.steps, sequential=args.sequential,
     hparams=dict(eta=args.eta, eta_explore=args.eta_explore, sigma=args.sigma,
@@ -298,7 +319,8 @@ def report(args, env, learner, grid, cfg, metrics, learner_state, hparams0, num_
       print(line)
     print(f"\nfirst success per rep {first.tolist()}, every later test succeeds from {stable.tolist()} "
           f"(0 = never; thesis: converged by iteration 15)")
-    print(f"RBFs updated: {100 * summary['active_fraction_mean']:.3f} % on average (P_NNS {num_nearest})"
+    rule = f"P_NNS {num_nearest}" if num_nearest else "global update"
+    print(f"RBFs updated: {100 * summary['active_fraction_mean']:.3f} % on average ({rule})"
           + (f"; P_NNS {args.proxy_nearest} on the same samples: {100 * summary['proxy_fraction_mean']:.2f} %"
              if "proxy_count" in metrics else "") + " (thesis 9.71 %)")
     print(f"seconds per iteration: {seconds_per_iteration:.2f} {per} (compile {compile_s:.1f} s); "
@@ -315,7 +337,7 @@ def report(args, env, learner, grid, cfg, metrics, learner_state, hparams0, num_
   with open(path, "w") as f:
     json.dump(summary, f, indent=1)
   if final:
-    figures = plot(args.out, metrics, traj, spec, tag)
+    figures = plot(args.out, metrics, traj, spec, tag, "SADPP (dual)" if args.algo == "sadpp-dual" else "LUDPP")
     print(f"wrote {path} and {', '.join(figures)}")
 
 if __name__ == "__main__":
