@@ -38,6 +38,7 @@ RBF is updated every iteration (active fraction 1). It is what LUDPP approximate
 
   python scripts/finger_study.py --small                        # CPU: 18 min on 2 shared cores
   python scripts/finger_study.py --algo sadpp-dual              # full SADPP, 3^12 RBFs (CPU: minutes)
+  python scripts/finger_study.py --merge a/finger_p500.json,b/finger_p500.json --out c   # reps run apart
   python scripts/finger_study.py --sequential --capacity 98304   # thesis P_NNS = 500: H200
 """
 
@@ -175,6 +176,105 @@ def plot_policy(out: str, traj: dict, tag: str) -> str:
   return path
 
 
+SETTINGS = ("grid_size", "num_nearest", "capacity", "solver", "iterations", "rollouts", "steps", "hparams")
+
+
+def merge_summaries(summaries: list[dict], first_seeds: list[int] | None = None) -> dict:
+  """One summary from runs of the same study made apart (other seeds, other sessions).
+
+  Args:
+    summaries: the parts' JSON summaries (as `report` writes them).
+    first_seeds: each part's first seed, for parts written before summaries recorded
+      ``seeds`` (their reps then ran seeds first_seed, first_seed + 1, ...).
+
+  Returns:
+    The summary over all reps, sorted by seed: curves, success, convergence and active
+    fractions recomputed from the per-rep curves; ``parts`` keeps each part's device,
+    seeds and timings; seconds per iteration is per rep (total run time / reps / T) when
+    every part ran one rep at a time, else None. Rep 0's greedy rollout is the first part's.
+
+  Raises:
+    ValueError: the parts' settings differ, or two parts share a seed.
+  """
+  base = summaries[0]
+  for other in summaries[1:]:
+    differs = [k for k in (*SETTINGS, "algo") if other.get(k, "ludpp" if k == "algo" else None)
+               != base.get(k, "ludpp" if k == "algo" else None)]
+    if differs:
+      raise ValueError(f"cannot merge finger studies whose settings differ in {differs}")
+  seeds = []
+  for i, part in enumerate(summaries):
+    if "seeds" in part:
+      seeds.append(list(part["seeds"]))
+    elif first_seeds is not None:
+      seeds.append(list(range(first_seeds[i], first_seeds[i] + part["reps"])))
+    else:
+      raise ValueError("a part records no seeds: pass first_seeds (--merge-first-seeds)")
+  flat = [s for part in seeds for s in part]
+  if len(set(flat)) != len(flat):
+    raise ValueError(f"cannot merge: the parts share seeds {sorted(flat)}")
+  order = np.argsort(flat)
+  curves = {k: np.concatenate([np.asarray(part["curves"][k]) for part in summaries])[order]
+            for k in base["curves"] if all(k in part["curves"] for part in summaries)}
+  reward, success = curves["test_reward"], curves["success"].astype(bool)
+  first, stable = convergence(success)
+  active_fraction = curves["active_count"] / base["grid_size"]
+  reps, iterations = reward.shape
+  run_s = float(sum(part["run_s"] for part in summaries))
+  merged = {k: base[k] for k in ("jax", *SETTINGS, "thesis") if k in base}
+  merged.update(
+    algo=base.get("algo", "ludpp"), device=sorted({part["device"] for part in summaries}), reps=reps,
+    seeds=sorted(flat), sequential=all(part.get("sequential") for part in summaries),
+    parts=[dict(device=part["device"], seeds=sd, compile_s=part["compile_s"], run_s=part["run_s"],
+                seconds_per_iteration=part["seconds_per_iteration"]) for part, sd in zip(summaries, seeds)],
+    run_s=run_s,
+    seconds_per_iteration=run_s / reps / iterations if all(part.get("sequential") for part in summaries) else None,
+    test_reward_mean=reward.mean(0).tolist(), test_reward_std=reward.std(0).tolist(),
+    success_rate=success.mean(0).tolist(), final_success_rate=float(success[:, -1].mean()),
+    first_success=first.tolist(), converged_from=stable.tolist(),
+    active_count_mean=curves["active_count"].mean(0).tolist(), active_fraction_mean=float(active_fraction.mean()),
+    active_full=any(part["active_full"] for part in summaries), nan=any(part["nan"] for part in summaries),
+    curves={k: v.tolist() for k, v in curves.items()},
+  )
+  if "proxy_count" in curves:
+    merged["proxy_fraction_mean"] = float((curves["proxy_count"] / base["grid_size"]).mean())
+  first_part = summaries[int(np.argmin([min(sd) for sd in seeds]))]
+  if "policy_rollout" in first_part:
+    merged["policy_rollout"] = first_part["policy_rollout"]
+  return merged
+
+
+def merge_main(args):
+  """--merge: writes the merged JSON and redraws Figs. 4.11 and 4.13 from it."""
+  paths = args.merge.split(",")
+  summaries = []
+  for path in paths:
+    with open(path) as f:
+      summaries.append(json.load(f))
+  first_seeds = [int(s) for s in args.merge_first_seeds.split(",")] if args.merge_first_seeds else None
+  merged = merge_summaries(summaries, first_seeds)
+  tag = os.path.splitext(os.path.basename(paths[0]))[0].removeprefix("finger_")
+  os.makedirs(args.out, exist_ok=True)
+  path = os.path.join(args.out, f"finger_{tag}.json")
+  with open(path, "w") as f:
+    json.dump(merged, f, indent=1)
+  spec = envs_mjx.make_env("finger").spec
+  metrics = {k: np.asarray(v) for k, v in merged["curves"].items()}
+  metrics["active_fraction"] = metrics["active_count"] / merged["grid_size"]
+  if "proxy_count" in metrics:
+    metrics["proxy_fraction"] = metrics["proxy_count"] / merged["grid_size"]
+  figures = []
+  if "policy_rollout" in merged:
+    traj = {k: np.asarray(v) for k, v in merged["policy_rollout"].items()}
+    traj["valves"] = np.asarray(spec.action_table)[traj["action"]]
+    figures = plot(args.out, metrics, traj, spec, tag, "SADPP (dual)" if merged["algo"] == "sadpp-dual" else "LUDPP")
+  print(f"merged {len(paths)} parts: {merged['reps']} reps (seeds {merged['seeds']}); success per iteration "
+        f"{np.round(merged['success_rate'], 2).tolist()}; first success {merged['first_success']}, stable from "
+        f"{merged['converged_from']}; RBFs updated {100 * merged['active_fraction_mean']:.2f} %; wrote {path}"
+        + (f" and {', '.join(figures)}" if figures else ""))
+  return merged
+
+
 def main():
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--algo", choices=("ludpp", "sadpp-dual"), default="ludpp",
@@ -200,11 +300,18 @@ def main():
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--sequential", action="store_true",
                  help="one repetition at a time (bounded memory; the JSON is rewritten after each)")
+  p.add_argument("--merge", default=None,
+                 help="comma list of finger_*.json of the same study over other seeds: merge them (no run)")
+  p.add_argument("--merge-first-seeds", default=None,
+                 help="with --merge: each part's first seed, for parts that record no seeds")
   p.add_argument("--out", default="docs/results/hand")
   p.add_argument("--save-checkpoint", default=None,
                  help="save the first call's runs (rep 0 with --sequential) here with dpp_jax.checkpoint, "
                       "for scripts/render_hand.py --checkpoint")
   args = p.parse_args()
+  if args.merge:
+    merge_main(args)
+    return
 
   env = envs_mjx.make_env("finger")
   spec = env.spec
@@ -290,7 +397,7 @@ def report(args, env, learner, grid, cfg, metrics, learner_state, hparams0, num_
   summary = dict(
     device=device_name(), jax=jax.__version__, algo=args.algo, grid_size=grid.size, num_nearest=num_nearest,
     capacity=capacity, solver=learner.config.solver, reps=reps, iterations=cfg.iterations, rollouts=cfg.rollouts,
-    steps=cfg.steps, sequential=args.sequential,
+    steps=cfg.steps, sequential=args.sequential, seeds=list(range(args.seed, args.seed + reps)),
     hparams=dict(eta=args.eta, eta_explore=args.eta_explore, sigma=args.sigma,
                  gamma=args.gamma, theta0_scale=args.theta0_scale),
     compile_s=compile_s, run_s=run_s, seconds_per_iteration=seconds_per_iteration,

@@ -5,6 +5,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(ROOT, "scripts", "finger_study.py")
 TINY = ("--reps", "2", "--iterations", "2", "--rollouts", "2", "--steps", "4", "--proxy-nearest", "3")
@@ -34,3 +36,37 @@ def test_sadpp_dual_refuses_random_initial_weights_before_compiling(tmp_path):
   proc = run("--algo", "sadpp-dual", "--theta0-scale", "1", *TINY, "--out", str(tmp_path))
   assert proc.returncode != 0 and "--theta0-scale" in proc.stderr
   assert "compiled" not in proc.stdout
+
+
+def synthetic_summary(seeds, success, with_seeds=True):
+  """A finger_study summary of len(seeds) reps × 3 iterations (what `report` writes)."""
+  reps = len(seeds)
+  part = dict(device="cpu:test", jax="0", algo="ludpp", grid_size=100, num_nearest=5, capacity=50, solver="dual",
+              iterations=3, rollouts=1, steps=2, hparams=dict(eta=1e-4), reps=reps, sequential=True,
+              compile_s=1.0, run_s=3.0 * reps, seconds_per_iteration=1.0, active_full=False, nan=False,
+              curves=dict(test_reward=[[-float(s)] * 3 for s in seeds], success=success,
+                          active_count=[[10 + s] * 3 for s in seeds]))
+  if with_seeds:
+    part["seeds"] = list(seeds)
+  return part
+
+
+def test_merge_summaries_orders_reps_by_seed_and_recomputes_convergence():
+  sys.path.insert(0, os.path.join(ROOT, "scripts"))
+  import finger_study
+
+  late = synthetic_summary([2], [[0, 1, 1]], with_seeds=False)
+  early = synthetic_summary([0, 1], [[1, 1, 1], [0, 0, 1]])
+  merged = finger_study.merge_summaries([late, early], first_seeds=[2, 0])
+  assert merged["seeds"] == [0, 1, 2] and merged["reps"] == 3
+  assert merged["curves"]["test_reward"] == [[-0.0] * 3, [-1.0] * 3, [-2.0] * 3]
+  assert merged["first_success"] == [1, 3, 2] and merged["converged_from"] == [1, 3, 2]
+  assert merged["success_rate"] == [1 / 3, 2 / 3, 1.0]
+  assert merged["active_fraction_mean"] == (10 + 11 + 12) / 3 / 100
+  assert merged["seconds_per_iteration"] == 1.0  # 9 s over 3 reps × 3 iterations
+  with pytest.raises(ValueError, match="share seeds"):
+    finger_study.merge_summaries([early, early])
+  with pytest.raises(ValueError, match="differ in"):
+    finger_study.merge_summaries([early, dict(synthetic_summary([5], [[0, 0, 0]]), num_nearest=7)])
+  with pytest.raises(ValueError, match="no seeds"):
+    finger_study.merge_summaries([early, late])
