@@ -193,7 +193,8 @@ def plot_band_panels(path: str, panels: Mapping[str, Mapping[str, dict]], metric
   line and the 10–90% band of `metric`, scaled by `scale`, iterations numbered from
   `first_iteration`; symlog y when `log`, a dashed line at `hline`."""
   plt = pyplot()
-  keys = list(panels)
+  # panels with no line of `metric` are dropped (a study that ran one family only)
+  keys = [k for k in panels if any(metric in c for c in panels[k].values())] or list(panels)[:1]
   fig, axes = plt.subplots(1, len(keys), figsize=(panel_width * len(keys), 3.2), squeeze=False)
   for ax, key in zip(axes[0], keys):
     for label, c in panels[key].items():

@@ -31,6 +31,11 @@ def test_plot_band_panels_writes_a_png(tmp_path):
   path = tmp_path / "panels.png"
   plot_band_panels(str(path), {"a": {"x": curves}, "b": {"y": curves}}, "test_reward", "r", "t", log=True, hline=-1)
   assert path.stat().st_size > 1000
+  one = tmp_path / "one.png"  # the empty panel "b" is dropped
+  plot_band_panels(str(one), {"a": {"x": curves}, "b": {}}, "test_reward", "r", "t")
+  import matplotlib.image
+
+  assert matplotlib.image.imread(str(one)).shape[1] < matplotlib.image.imread(str(path)).shape[1]
 
 
 def test_device_name_names_the_platform():
