@@ -25,8 +25,14 @@ def run_study(tmp_path, *args):
   return out, proc.stdout
 
 
-def test_dof_study_small_runs_all_three_kernel_learners(tmp_path):
-  out, stdout = run_study(tmp_path, "dof", "--dofs", "2")
+@pytest.fixture(scope="module")
+def dof_study(tmp_path_factory):
+  """The small dof study at 2 DOF, seeds {0, 1} (shared by the tests below)."""
+  return run_study(tmp_path_factory.mktemp("dof"), "dof", "--dofs", "2")
+
+
+def test_dof_study_small_runs_all_three_kernel_learners(dof_study):
+  out, stdout = dof_study
   rows = json.loads((out / "dof.json").read_text())
   assert [r["algo"] for r in rows] == ["kdpp", "klspi", "klspe"]
   for r in rows:
@@ -57,8 +63,9 @@ def test_eta_study_small_writes_one_row_per_value(tmp_path, name):
   assert [r["value"] for r in rows] == [0.01, 1.0] and all(r["runs"] == 2 for r in rows)
 
 
-def test_dof_study_merges_disjoint_seed_ranges(tmp_path):
-  """Two calls over seeds {0, 1} and {2} merge into one 3-run row recomputed from the runs."""
+def test_dof_study_merges_disjoint_seed_ranges(dof_study, tmp_path):
+  """The study's seeds {0, 1} and a KDPP call over seed {2} merge into one 3-run KDPP row
+  recomputed from the runs; the KLSPI/KLSPE cells, in one part only, pass through."""
 
   def dof(out, seeds, offset):
     cmd = [sys.executable, SCRIPT, "dof", "--small", "--dofs", "2", "--algos", "kdpp", "--kinematics", "analytic",
@@ -66,8 +73,7 @@ def test_dof_study_merges_disjoint_seed_ranges(tmp_path):
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
 
-  a, b, merged = tmp_path / "a", tmp_path / "b", tmp_path / "ab"
-  dof(a, 2, 0)
+  a, b, merged = dof_study[0], tmp_path / "b", tmp_path / "ab"
   dof(b, 1, 2)
   merge = [sys.executable, SCRIPT, "merge", "--inputs", f"{b},{a}", "--out", str(merged)]
   proc = subprocess.run(merge, capture_output=True, text=True, timeout=600, cwd=ROOT)
@@ -75,7 +81,8 @@ def test_dof_study_merges_disjoint_seed_ranges(tmp_path):
 
   from dpp_jax.results import summarise_runs
 
-  [row] = json.loads((merged / "dof.json").read_text())
+  row, *others = json.loads((merged / "dof.json").read_text())
+  assert [r["algo"] for r in others] == ["klspi", "klspe"] and all(r["runs"] == 2 for r in others)
   runs = {p: np.load(p / "runs_kdpp_2dof.npz") for p in (a, b, merged)}
   assert row["runs"] == 3 and row["seeds"] == [0, 1, 2]
   assert runs[merged]["seeds"].tolist() == [0, 1, 2]
@@ -84,7 +91,7 @@ def test_dof_study_merges_disjoint_seed_ranges(tmp_path):
   expected = summarise_runs({k: runs[merged][k] for k in runs[merged].files})
   assert {k: row[k] for k in expected} == expected
   np.testing.assert_allclose(row["curves"]["test_reward"]["mean"], runs[merged]["test_reward"].mean(0))
-  parts = [json.loads((p / "dof.json").read_text())[0] for p in (a, b)]
+  parts = [json.loads((p / "dof.json").read_text())[0] for p in (a, b)]  # their KDPP rows
   assert row["seconds"] == pytest.approx(sum(p["seconds"] for p in parts))
   assert (merged / "fig5_2_reward_thesis_relative.png").stat().st_size > 1000
 
