@@ -180,13 +180,7 @@ def study_dof(args):
                                                              min(args.seeds, 10))
       write_json(os.path.join(args.out, "dof.json"), rows)
   tag = f"{args.preset}_{args.angles}"
-  plot_panels(os.path.join(args.out, f"fig5_2_reward_{tag}.png"), reward_groups, "test_reward", "test reward",
-              "Fig. 5.2: test reward (mean, 10–90%)", log=True, hline=-1.0)
-  plot_panels(os.path.join(args.out, f"fig5_4_dictionary_{tag}.png"), reward_groups, "dictionary_size",
-              "dictionary size", "Fig. 5.4: dictionary size")
-  plot_panels(os.path.join(args.out, f"fig5_8_bellman_{tag}.png"), reward_groups, "bellman_error",
-              "mean Bellman error (eq. 5.10)", "Fig. 5.8: Bellman error", log=True)
-  plot_success(os.path.join(args.out, f"fig5_3_success_{tag}.png"), rows)
+  plot_dof_figures(args.out, tag, reward_groups, rows)
   plot_trajectories(os.path.join(args.out, f"fig5_3_trajectories_{tag}.png"), traj_groups, args.angles,
                     np.asarray(envs_mjx.reacher.TARGET))
   return rows
@@ -265,14 +259,19 @@ def study_merge(args):
     groups.setdefault(f"{row['dof']} DOF", {})[row["algo"]] = row["curves"]
   write_json(os.path.join(args.out, "dof.json"), rows)
   tag = f"{rows[0]['preset']}_{rows[0]['angles']}"
-  plot_panels(os.path.join(args.out, f"fig5_2_reward_{tag}.png"), groups, "test_reward", "test reward",
-              "Fig. 5.2: test reward (mean, 10–90%)", log=True, hline=-1.0)
-  plot_panels(os.path.join(args.out, f"fig5_4_dictionary_{tag}.png"), groups, "dictionary_size",
-              "dictionary size", "Fig. 5.4: dictionary size")
-  plot_panels(os.path.join(args.out, f"fig5_8_bellman_{tag}.png"), groups, "bellman_error",
-              "mean Bellman error (eq. 5.10)", "Fig. 5.8: Bellman error", log=True)
-  plot_success(os.path.join(args.out, f"fig5_3_success_{tag}.png"), rows)
+  plot_dof_figures(args.out, tag, groups, rows)
   return rows
+
+
+def plot_dof_figures(out: str, tag: str, groups: dict, rows: list[dict]):
+  """Figs. 5.2, 5.4, 5.8 (curves per DOF panel) and Fig. 5.3's success bars of a dof study."""
+  plot_panels(os.path.join(out, f"fig5_2_reward_{tag}.png"), groups, "test_reward", "test reward",
+              "Fig. 5.2: test reward (mean, 10–90%)", log=True, hline=-1.0)
+  plot_panels(os.path.join(out, f"fig5_4_dictionary_{tag}.png"), groups, "dictionary_size",
+              "dictionary size", "Fig. 5.4: dictionary size")
+  plot_panels(os.path.join(out, f"fig5_8_bellman_{tag}.png"), groups, "bellman_error",
+              "mean Bellman error (eq. 5.10)", "Fig. 5.8: Bellman error", log=True)
+  plot_success(os.path.join(out, f"fig5_3_success_{tag}.png"), rows)
 
 
 def plot_success(path: str, rows):
