@@ -117,11 +117,13 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from jax.typing import ArrayLike
-from mujoco import mjx
 
 from dpp_jax.env import EnvSpec
 from envs_mjx import pam
-from envs_mjx._checks import check_init_pressure, check_signs, check_time, default_float, is_concrete
+from envs_mjx._checks import check_init_pressure, check_signs, default_float, is_concrete
+from envs_mjx._pam_hand import (
+  PAMHandEnv, half_pi_spec, mjx_step, muscle_params, put_mjx, step_times, tendon_muscle_forces, valve_schedule,
+  valve_step)
 from envs_mjx.finger import KINEMATICS, tendon_jacobian
 
 NUM_FINGERS = 2
@@ -338,12 +340,7 @@ def _mj_model(timestep: float) -> mujoco.MjModel:
 def _mjx_model_and_data(timestep: float, dtype: np.dtype):
   """(mjx.Model, mjx.Data at q = 0, tendon Jacobian [12, 7] as NumPy), built once."""
   m = _mj_model(timestep)
-  with jax.ensure_compile_time_eval():
-    model = mjx.put_model(m, impl="jax")
-    data = mjx.make_data(model)
-  if data.qpos.dtype != dtype:
-    raise RuntimeError(f"mjx built qpos as {data.qpos.dtype}, expected {dtype}")
-  return model, data, tendon_jacobian(m)
+  return (*put_mjx(m, dtype), tendon_jacobian(m))
 
 
 # --- actions -------------------------------------------------------------------------------
@@ -408,7 +405,7 @@ def _joint_bounds() -> tuple[np.ndarray, np.ndarray]:
 
 
 @dataclasses.dataclass(frozen=True)
-class BottleCap:
+class BottleCap(PAMHandEnv):
   """Two-finger PAM bottle-cap unscrewing of thesis §5.3.1 (see the module docstring).
 
   Args:
@@ -423,6 +420,7 @@ class BottleCap:
       timesteps, or ``action_time > control_period``.
   """
 
+  _build_mj_model = staticmethod(_mj_model)  # for `mj_model`; no annotation: not a field
   touch: bool = True
   timestep: float = KINEMATICS["timestep"]
   control_period: float = CONTROL_PERIOD
@@ -433,18 +431,8 @@ class BottleCap:
     if not isinstance(self.touch, (bool, np.bool_)):
       raise ValueError(f"touch must be a bool, got {self.touch!r}")
     object.__setattr__(self, "touch", bool(self.touch))
-    if isinstance(self.timestep, bool) or not isinstance(self.timestep, (int, float, np.floating)):
-      raise ValueError(f"timestep must be a float (s), got {self.timestep!r}")
-    if not (math.isfinite(self.timestep) and 0 < self.timestep <= 0.05):
-      raise ValueError(f"timestep must be in (0, 0.05] s, got {self.timestep}")
-    object.__setattr__(self, "timestep", float(self.timestep))
-    period = check_time("control_period", self.control_period, self.timestep)
-    action_time = self.control_period if self.action_time is None else self.action_time
-    active = check_time("action_time", action_time, self.timestep)
-    if active > period:
-      raise ValueError(f"action_time ({action_time} s) must be <= control_period ({self.control_period} s)")
-    object.__setattr__(self, "control_period", float(self.control_period))
-    object.__setattr__(self, "action_time", float(action_time))
+    for name, value in step_times(self.timestep, self.control_period, self.action_time).items():
+      object.__setattr__(self, name, value)  # frozen: the validated floats replace the inputs
     jlo, jhi = _joint_bounds()
     lo, hi = [], []
     for f in range(NUM_FINGERS):
@@ -454,32 +442,10 @@ class BottleCap:
       if self.touch:
         lo += [0.0] * 4
         hi += [1.0] * 4
-    lo, hi = np.array(lo), np.array(hi)
-    spec = EnvSpec(
-      name="bottle_cap" if self.touch else "bottle_cap-notouch",
-      obs_size=lo.size,
-      action_table=action_table(),
-      obs_scale=(hi - lo) / (math.pi / 2),
-      horizon=HORIZON,
-      success_threshold=SUCCESS_ANGLE - 1e-6,
-      test_metric="sum",
-      obs_low=lo,
-      obs_high=hi,
-    )
+    name = "bottle_cap" if self.touch else "bottle_cap-notouch"
+    spec = half_pi_spec(np.array(lo), np.array(hi), name=name, action_table=action_table(), horizon=HORIZON,
+                        success_threshold=SUCCESS_ANGLE - 1e-6, test_metric="sum")
     object.__setattr__(self, "spec", spec)
-
-  @property
-  def substeps(self) -> int:
-    return round(self.control_period / self.timestep)
-
-  @property
-  def valve_substeps(self) -> int:
-    return round(self.action_time / self.timestep)
-
-  @property
-  def mj_model(self) -> mujoco.MjModel:
-    """The MuJoCo (C) model (cached; treat as read-only)."""
-    return _mj_model(self.timestep)
 
   # Params ---------------------------------------------------------------------------------
 
@@ -487,14 +453,11 @@ class BottleCap:
     """The defaults of the module docstring, in jax's default float dtype."""
     dtype = default_float()
     k = KINEMATICS
-    muscle = pam.default_pam_params(dtype)
     arms = np.repeat([ABDUCTION_MOMENT_ARM, k["moment_arm_b"], k["moment_arm_a"]] * NUM_FINGERS, 2)
-    muscles = pam.PAMParams(**{f: jnp.full((NUM_MUSCLES,), v, dtype) for f, v in muscle._asdict().items()})
-    muscles = muscles._replace(pulley_radius=jnp.asarray(arms, dtype))
     arr = functools.partial(jnp.asarray, dtype=dtype)
     theta0 = INIT_THETA * NUM_FINGERS
     return BottleCapParams(
-      pam=muscles,
+      pam=muscle_params(arms, dtype),
       neutral_angle=arr(theta0),
       init_theta=arr(theta0),
       init_pressure=jnp.full((NUM_MUSCLES,), INIT_PRESSURE, dtype),
@@ -543,22 +506,13 @@ class BottleCap:
     jac = jnp.asarray(jac, dtype)[:, :NUM_JOINTS]
     q = jnp.asarray(qpos, dtype)[:NUM_JOINTS]
     qd = jnp.asarray(qvel, dtype)[:NUM_JOINTS]
-    m = params.pam
-    contraction = m.neutral_contraction - (jac @ (q - params.neutral_angle)) / m.rest_length
-    rate = -(jac @ qd) / m.rest_length
-    p = jnp.clip(jnp.asarray(pressure, dtype), m.min_pressure, m.max_pressure)
-    return pam.mckibben_force(m, p, contraction, rate)
+    return tendon_muscle_forces(params.pam, jac, q, qd, params.neutral_angle, jnp.asarray(pressure, dtype))
 
   def _substep(self, params, model, carry, command):
     data, pressure = carry
     force = self.muscle_forces(params, data.qpos, data.qvel, pressure)
-    # MJX relies on NumPy rank promotion: trace it under the standard rules (as finger.py).
-    with jax.numpy_rank_promotion("allow"), jax.numpy_dtype_promotion("standard"):
-      new = mjx.step(model, data.replace(ctrl=force.astype(data.ctrl.dtype)))
-    new = jax.tree.map(lambda x, y: y.astype(x.dtype) if hasattr(y, "astype") else y, data, new)
-    m = params.pam
-    m = m._replace(inflate_rate=jnp.maximum(m.inflate_rate, 0.0), deflate_rate=jnp.maximum(m.deflate_rate, 0.0))
-    return (new, pam.pressure_step(m, pressure, command, self.timestep)), None
+    new = mjx_step(model, data, force)
+    return (new, valve_step(params.pam, pressure, command, self.timestep)), None
 
   def simulate(self, params: BottleCapParams, state: BottleCapState, commands: ArrayLike) -> BottleCapState:
     """Runs K substeps with per-substep valve commands [K, 12] ∈ {−1, 0, 1} (no done logic)."""
@@ -614,9 +568,7 @@ class BottleCap:
     Returns:
       (next state, r_t []).
     """
-    valves = valve_commands(action)
-    active = jnp.arange(self.substeps) < self.valve_substeps
-    commands = jnp.where(active[:, None], valves[None, :], 0)
+    commands = valve_schedule(valve_commands(action), self.substeps, self.valve_substeps)
     new = self.simulate(params, state, commands)
     done = new.cap_angle - new.start_angle >= params.success_angle
     new = new._replace(done=done)

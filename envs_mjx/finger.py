@@ -124,7 +124,10 @@ from mujoco import mjx
 
 from dpp_jax.env import EnvSpec
 from envs_mjx import pam
-from envs_mjx._checks import check_init_pressure, check_signs, check_time, default_float, is_concrete
+from envs_mjx._checks import check_init_pressure, check_signs, default_float, is_concrete
+from envs_mjx._pam_hand import (
+  PAMHandEnv, half_pi_spec, mjx_step, muscle_params, put_mjx, step_times, tendon_muscle_forces, valve_schedule,
+  valve_step)
 
 # --- the Shadow hand first finger, transcribed (module docstring) ----------------------
 
@@ -303,12 +306,7 @@ def tendon_jacobian(m: mujoco.MjModel) -> np.ndarray:
 def _mjx_model_and_data(timestep: float, dtype: np.dtype):
   """(mjx.Model, mjx.Data at q = 0, tendon Jacobian [4, 2] as NumPy), built eagerly once."""
   m = _mj_model(timestep)
-  with jax.ensure_compile_time_eval():
-    model = mjx.put_model(m, impl="jax")
-    data = mjx.make_data(model)
-  if data.qpos.dtype != dtype:
-    raise RuntimeError(f"mjx built qpos as {data.qpos.dtype}, expected {dtype}")
-  return model, data, tendon_jacobian(m)
+  return (*put_mjx(m, dtype), tendon_jacobian(m))
 
 
 # --- actions ---------------------------------------------------------------------------
@@ -333,7 +331,7 @@ def valve_commands(action: ArrayLike) -> jax.Array:
 
 
 @dataclasses.dataclass(frozen=True)
-class Finger:
+class Finger(PAMHandEnv):
   """The two-joint PAM finger reaching task of thesis §4.3.3 (see the module docstring).
 
   Args:
@@ -348,56 +346,20 @@ class Finger:
       ``action_time > control_period``.
   """
 
+  _build_mj_model = staticmethod(_mj_model)  # for `mj_model`; no annotation: not a field
   timestep: float = KINEMATICS["timestep"]
   control_period: float = CONTROL_PERIOD
   action_time: float | None = None
   spec: EnvSpec = dataclasses.field(init=False, compare=False, repr=False)
 
   def __post_init__(self):
-    if isinstance(self.timestep, bool) or not isinstance(self.timestep, (int, float, np.floating)):
-      raise ValueError(f"timestep must be a float (s), got {self.timestep!r}")
-    if not (math.isfinite(self.timestep) and 0 < self.timestep <= 0.05):
-      raise ValueError(f"timestep must be in (0, 0.05] s, got {self.timestep}")
-    object.__setattr__(self, "timestep", float(self.timestep))
-    period = check_time("control_period", self.control_period, self.timestep)
-    action_time = self.control_period if self.action_time is None else self.action_time
-    active = check_time("action_time", action_time, self.timestep)
-    if active > period:
-      raise ValueError(f"action_time ({action_time} s) must be <= control_period ({self.control_period} s)")
-    object.__setattr__(self, "control_period", float(self.control_period))
-    object.__setattr__(self, "action_time", float(action_time))
-    half_pi = math.pi / 2
+    for name, value in step_times(self.timestep, self.control_period, self.action_time).items():
+      object.__setattr__(self, name, value)  # frozen: the validated floats replace the inputs
     lo = np.array([0.0, -VELOCITY_BOUND, 100.0, 100.0] * 2)
-    hi = np.array([half_pi, VELOCITY_BOUND, 300.0, 300.0] * 2)
-    spec = EnvSpec(
-      name="finger",
-      obs_size=8,
-      action_table=action_table(),
-      obs_scale=(hi - lo) / half_pi,
-      horizon=HORIZON,
-      success_threshold=SUCCESS_THRESHOLD,
-      test_metric="last",
-      obs_low=lo,
-      obs_high=hi,
-    )
+    hi = np.array([math.pi / 2, VELOCITY_BOUND, 300.0, 300.0] * 2)
+    spec = half_pi_spec(lo, hi, name="finger", action_table=action_table(), horizon=HORIZON,
+                        success_threshold=SUCCESS_THRESHOLD, test_metric="last")
     object.__setattr__(self, "spec", spec)
-
-  # Static sizes -------------------------------------------------------------------------
-
-  @property
-  def substeps(self) -> int:
-    """Physics substeps per env step (125 by default)."""
-    return round(self.control_period / self.timestep)
-
-  @property
-  def valve_substeps(self) -> int:
-    """Substeps of a step during which the valves follow the action."""
-    return round(self.action_time / self.timestep)
-
-  @property
-  def mj_model(self) -> mujoco.MjModel:
-    """The MuJoCo (C) model (cached; treat as read-only)."""
-    return _mj_model(self.timestep)
 
   # Params -------------------------------------------------------------------------------
 
@@ -405,13 +367,10 @@ class Finger:
     """The defaults of the module docstring, in jax's default float dtype."""
     dtype = default_float()
     k = KINEMATICS
-    muscle = pam.default_pam_params(dtype)
     arms = (k["moment_arm_a"], k["moment_arm_a"], k["moment_arm_b"], k["moment_arm_b"])
-    muscles = pam.PAMParams(**{f: jnp.full((NUM_VALVES,), v, dtype) for f, v in muscle._asdict().items()})
-    muscles = muscles._replace(pulley_radius=jnp.asarray(arms, dtype))
     arr = functools.partial(jnp.asarray, dtype=dtype)
     return FingerParams(
-      pam=muscles,
+      pam=muscle_params(arms, dtype),
       neutral_angle=arr(INIT_THETA),
       init_theta=arr(INIT_THETA),
       init_pressure=jnp.full((NUM_VALVES,), INIT_PRESSURE, dtype),
@@ -466,28 +425,14 @@ class Finger:
     q = self._qpos(jnp.asarray(theta, dtype))
     qd = self._qpos(jnp.asarray(theta_dot, dtype))
     qn = self._qpos(jnp.asarray(params.neutral_angle, dtype))
-    m = params.pam
-    excursion = jac @ (q - qn)  # L_i(q) − L_i(q_n)
-    contraction = m.neutral_contraction - excursion / m.rest_length
-    rate = -(jac @ qd) / m.rest_length
-    p = jnp.clip(jnp.asarray(pressure, dtype), m.min_pressure, m.max_pressure)
-    return pam.mckibben_force(m, p, contraction, rate)
+    return tendon_muscle_forces(params.pam, jac, q, qd, qn, jnp.asarray(pressure, dtype))
 
   def _substep(self, params, model, carry, command):
     """One substep (F.1)–(F.4) on carry = (mjx.Data, P [4]); valve rates used as max(k, 0)."""
     data, pressure = carry
     force = self.muscle_forces(params, self._theta(data.qpos), self._theta(data.qvel), pressure)
-    # MJX's own code relies on NumPy rank promotion: trace it under the standard rules
-    # even when the caller runs under strict promotion (as our tests do).
-    with jax.numpy_rank_promotion("allow"), jax.numpy_dtype_promotion("standard"):
-      new = mjx.step(model, data.replace(ctrl=force.astype(data.ctrl.dtype)))
-    # mjx.step may widen a few int32 fields to int64 under x64: keep the carry's dtypes.
-    new = jax.tree.map(lambda x, y: y.astype(x.dtype) if hasattr(y, "astype") else y, data, new)
-    m = params.pam
-    m = m._replace(inflate_rate=jnp.maximum(m.inflate_rate, 0.0),
-                   deflate_rate=jnp.maximum(m.deflate_rate, 0.0))
-    pressure = pam.pressure_step(m, pressure, command, self.timestep)
-    return (new, pressure), force
+    new = mjx_step(model, data, force)
+    return (new, valve_step(params.pam, pressure, command, self.timestep)), force
 
   def simulate(
     self, params: FingerParams, state: FingerState, commands: ArrayLike
@@ -557,9 +502,7 @@ class Finger:
     Returns:
       (next state, r_t []).
     """
-    valves = valve_commands(action)
-    active = jnp.arange(self.substeps) < self.valve_substeps
-    commands = jnp.where(active[:, None], valves[None, :], 0)
+    commands = valve_schedule(valve_commands(action), self.substeps, self.valve_substeps)
     new_state, _ = self.simulate(params, state, commands)
     return new_state, self.reward(params, new_state.theta)
 

@@ -23,20 +23,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import envs_mjx  # noqa: E402
+from bench_finger import make_rollouts  # noqa: E402  (scripts/ is on sys.path)
 from dpp_jax.results import device_name  # noqa: E402
-
-
-def make_rollouts(env, steps: int):
-  def one(params, state, key):
-    actions = jax.random.randint(key, (steps,), 0, env.spec.num_actions, jnp.int32)
-
-    def body(s, a):
-      s2, r = env.step(params, s, a)
-      return s2, (env.observe(params, s2), r)
-
-    return jax.lax.scan(body, state, actions)[1]
-
-  return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
 
 
 def main(argv=None):
@@ -55,7 +43,7 @@ def main(argv=None):
   params = env.default_params()
   print(f"device {device_name()}, substeps/step {env.substeps}, steps/call {args.steps}")
   for b in batches:
-    fn = make_rollouts(env, args.steps)
+    fn = make_rollouts(env, args.steps, state_axis=0)
     state = env.reset(params, jax.random.key(0))
     states = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), state)
     keys = jax.random.split(jax.random.key(1), b)

@@ -32,7 +32,13 @@ from envs_mjx import finger as finger_module  # noqa: E402
 from dpp_jax.results import device_name  # noqa: E402
 
 
-def make_rollouts(env, steps: int):
+def make_rollouts(env, steps: int, state_axis: int | None = None):
+  """Jitted (params, state, keys [B]) → (obs, rewards) [B, steps] of uniformly random actions.
+
+  A batch of B rollouts, one per key, from one start state, or (``state_axis=0``) from a
+  batch of start states [B].
+  """
+
   def one(params, state, key):
     actions = jax.random.randint(key, (steps,), 0, env.spec.num_actions, jnp.int32)
 
@@ -42,7 +48,7 @@ def make_rollouts(env, steps: int):
 
     return jax.lax.scan(body, state, actions)[1]
 
-  return jax.jit(jax.vmap(one, in_axes=(None, None, 0)))
+  return jax.jit(jax.vmap(one, in_axes=(None, state_axis, 0)))
 
 
 def bench_mjx(env, batch: int, steps: int, repeats: int) -> dict:
