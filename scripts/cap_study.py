@@ -155,17 +155,20 @@ class Policy(NamedTuple):
 
 
 def thesis_hparams(args) -> HParams:
-  """§5.2.1's values in the n ≥ 20 row (TOL 0.05, as I = 10), with any flag overrides."""
-  hp = get_preset("thesis", 20).hparams
+  """The preset's values in the n ≥ 20 row (thesis: §5.2.1's, TOL 0.05, as I = 10), with
+  any flag overrides."""
+  hp = get_preset(args.preset, 20).hparams
   overrides = dict(eta=args.eta, eta_explore=args.eta_explore, sigma=args.sigma, tol=args.tol,
                    state_bandwidth=args.state_bandwidth)
   return hp._replace(**{k: v for k, v in overrides.items() if v is not None})
 
 
 def learner_settings(args, config: TrainConfig) -> dict:
-  """The thesis preset's KDPP options (zero prior, feature ridge) with capacity C."""
-  settings = dict(get_preset("thesis", 20).learner)
+  """The preset's KDPP options (thesis: zero prior, feature ridge) with capacity C."""
+  settings = dict(get_preset(args.preset, 20).learner)
   settings["capacity"] = args.capacity or config.iterations * config.samples_per_iteration
+  if args.prior is not None:
+    settings["prior"] = args.prior
   return settings
 
 
@@ -629,6 +632,9 @@ def parse_args(argv=None):
   p.add_argument("--variants", default="touch,notouch", help="comma list of touch, notouch")
   p.add_argument("--tsne-points", type=int, default=None, help="states in the t-SNE map (2000; 0 skips it)")
   p.add_argument("--seed-offset", type=int, default=0, help="seeds are seed_offset + range(reps)")
+  p.add_argument("--preset", default="thesis", choices=["thesis", "default"],
+                 help="base settings (dpp_jax.presets, the n >= 20 row); the flags below override them")
+  p.add_argument("--prior", default=None, choices=["zero", "mean"], help="KDPP prior (thesis preset: zero)")
   p.add_argument("--eta", type=float, default=None, help="η (thesis 0.01)")
   p.add_argument("--eta-explore", type=float, default=None, help="η_explore (0.01)")
   p.add_argument("--sigma", type=float, default=None, help="σ (0.1)")
