@@ -60,6 +60,8 @@ for s in "$@"; do
     finger) stage finger 170 python3 scripts/finger_study.py --solver dual --sequential --out /tmp/res/finger \
               --save-checkpoint /tmp/ckpt/finger ;;
     cap) stage cap 170 python3 scripts/cap_study.py --no-policies --out /tmp/res/cap ;;
+    cap_tuned) stage cap_tuned 170 python3 scripts/cap_study.py --no-policies --preset default --eta 10 \
+                 --eta-explore 10 --state-bandwidth 2 --reps "${CAP_REPS:-5}" --out /tmp/res/cap_tuned ;;
     render) MUJOCO_GL=egl stage render 40 python3 scripts/render_hand.py --gl egl --task finger \
               --checkpoint /tmp/ckpt/finger --out /tmp/res/render ;;
     *) echo "unknown stage $s" | tee -a "$OUT/stages.txt" ;;
