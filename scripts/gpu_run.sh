@@ -13,6 +13,7 @@
 #       python scripts/ch5_study.py merge --inputs A,B --out C joins the halves
 #   bash scripts/gpu_run.sh linear_bench fig4_4                 # chapter 4 at thesis size
 #   LINEAR_DOFS=3,4 bash scripts/gpu_run.sh fig4_6
+#   bash scripts/gpu_run.sh cap_tuned                           # the cap's searched settings, GPU time
 # A cold start costs ~250 s of the session's 30 device minutes and the machine goes back
 # 30 s after a call: make the next call at once, or put everything in one.
 set -u
