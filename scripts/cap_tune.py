@@ -42,7 +42,7 @@ from dpp_jax.results import device_name, write_json  # noqa: E402
 from dpp_jax.sweep import Sweep, make_sweep  # noqa: E402
 from dpp_jax.train import TrainConfig, make_trainer  # noqa: E402
 
-from cap_study import StepOnce, env_params_for, rotation_degrees  # noqa: E402
+from cap_study import StepOnce, env_params_for, learner_settings, rotation_degrees  # noqa: E402
 
 
 def parse_grid(entries: list[str]) -> list[dict]:
@@ -115,7 +115,8 @@ def print_rows(rows: list[dict]) -> None:
 def parse_args(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--grid", action="append", default=[], help="name=v1,v2 or name1,name2=v1,v2 (repeatable)")
-  p.add_argument("--base", default="default", choices=["thesis", "default"], help="preset for the other settings")
+  p.add_argument("--base", dest="preset", default="default", choices=["thesis", "default"],
+                 help="preset for the other settings")
   p.add_argument("--prior", default=None, choices=["zero", "mean"], help="override the preset's prior")
   p.add_argument("--seeds", type=int, default=2)
   p.add_argument("--seed-offset", type=int, default=0)
@@ -126,13 +127,15 @@ def parse_args(argv=None):
   p.add_argument("--touch-scale", type=float, default=1.0)
   p.add_argument("--out", default=None, help="folder for cap_tune.json")
   args = p.parse_args(argv)
+  args.capacity = None  # cap_study.learner_settings: T·I·J, never full
   for name in ("seeds", "iterations", "rollouts", "steps"):
     if getattr(args, name) < 1:
       p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
   try:
     args.configs = parse_grid(args.grid)
-    args.sweep = config_sweep(get_preset(args.base, 20).hparams, args.configs,
-                              list(range(args.seed_offset, args.seed_offset + args.seeds)))
+    args.seed_list = list(range(args.seed_offset, args.seed_offset + args.seeds))
+    # the n >= 20 row: I = 10 as in §5.3.1
+    args.sweep = config_sweep(get_preset(args.preset, 20).hparams, args.configs, args.seed_list)
   except ValueError as e:  # before anything compiles
     p.error(str(e))
   return args
@@ -140,18 +143,14 @@ def parse_args(argv=None):
 
 def main(argv=None) -> dict:
   args = parse_args(argv)
-  seeds = list(range(args.seed_offset, args.seed_offset + args.seeds))
-  preset = get_preset(args.base, 20)  # the n >= 20 row: I = 10 as in §5.3.1
+  seeds, sweep = args.seed_list, args.sweep
   config = TrainConfig(iterations=args.iterations, rollouts=args.rollouts, steps=args.steps)
-  learner_options = dict(preset.learner, capacity=config.iterations * config.samples_per_iteration)
-  if args.prior:
-    learner_options["prior"] = args.prior
-  sweep = args.sweep
+  learner_options = learner_settings(args, config)
   env = StepOnce(envs_mjx.make_env("bottle_cap", touch=not args.notouch))
   learner = kdpp(env.spec, **learner_options)
   trainer = make_trainer(env, learner, config, env_params_for(env, 1.0, args.touch_scale))
   print(f"device {device_name()}, jax {jax.__version__}: {len(args.configs)} configs × {len(seeds)} seeds = "
-        f"{sweep.size} runs of {args.iterations} × {args.rollouts}×{args.steps}, base {args.base} "
+        f"{sweep.size} runs of {args.iterations} × {args.rollouts}×{args.steps}, base {args.preset} "
         f"({learner_options})", flush=True)
   start = time.perf_counter()
   program = jax.jit(jax.vmap(trainer.train)).lower(sweep.keys, sweep.hparams).compile()
@@ -165,9 +164,9 @@ def main(argv=None) -> dict:
   print(f"ran in {run_s:.1f} s")
   print_rows(rows)
   summary = dict(device=device_name(), jax=jax.__version__, argv=sys.argv[1:] if argv is None else list(argv),
-                 base=args.base, learner=learner_options,
-                 base_hparams=preset.hparams._asdict(), touch=not args.notouch, iterations=args.iterations,
-                 rollouts=args.rollouts, steps=args.steps, compile_s=compile_s, run_s=run_s, rows=rows)
+                 base=args.preset, learner=learner_options,
+                 base_hparams=get_preset(args.preset, 20).hparams._asdict(), touch=not args.notouch,
+                 iterations=args.iterations, rollouts=args.rollouts, steps=args.steps, compile_s=compile_s, run_s=run_s, rows=rows)
   if args.out:
     os.makedirs(args.out, exist_ok=True)
     write_json(os.path.join(args.out, "cap_tune.json"), summary)
