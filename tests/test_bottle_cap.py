@@ -27,6 +27,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
+import env_rollouts
 from envs_mjx import BottleCap, bottle_cap_mjcf, make_env
 from envs_mjx import bottle_cap as bc
 
@@ -49,22 +50,11 @@ def _forward():
   return fwd
 
 
-@jax.jit
-def _rollouts(params, states, actions):
-  """[B] states, [B, T] actions → states [B, T], rewards [B, T], obs [B, T, 32]."""
-
-  def one(state, acts):
-    def body(s, a):
-      s2, r = ENV.step(params, s, a)
-      return s2, (s2, r, ENV.observe(params, s2))
-
-    return jax.lax.scan(body, state, acts)[1]
-
-  return jax.vmap(one)(states, actions)
+_rollouts = env_rollouts.batched_rollouts(ENV)  # obs [B, T, 32]
 
 
 def _batch(state, n=B):
-  return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), state)
+  return env_rollouts.broadcast_batch(state, n)
 
 
 o = bc.option

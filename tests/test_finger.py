@@ -27,6 +27,7 @@ import mujoco
 import numpy as np
 import pytest
 
+import env_rollouts
 import envs_mjx
 from dpp_jax import features
 from envs_mjx import Finger, FingerParams, FingerState, finger_mjcf, make_env, pam
@@ -58,18 +59,7 @@ def _simulate(params, state, commands):
   return ENV.simulate(params, state, commands)
 
 
-@jax.jit
-def _rollouts(params, states, actions):
-  """[B] states, [B, T] actions → states [B, T], rewards [B, T], obs [B, T, 8]."""
-
-  def one(state, acts):
-    def body(s, a):
-      s2, r = ENV.step(params, s, a)
-      return s2, (s2, r, ENV.observe(params, s2))
-
-    return jax.lax.scan(body, state, acts)[1]
-
-  return jax.vmap(one)(states, actions)
+_rollouts = env_rollouts.batched_rollouts(ENV)  # obs [B, T, 8]
 
 
 def _start(params=None):
@@ -78,7 +68,7 @@ def _start(params=None):
 
 
 def _batch(state, n=B):
-  return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), state)
+  return env_rollouts.broadcast_batch(state, n)
 
 
 def _commands():
