@@ -3,6 +3,7 @@
 import functools
 import glob
 import os
+import pathlib
 import random
 import shutil
 import signal
@@ -144,7 +145,7 @@ def test_more_iterations_pads_the_buffer(saved, tmp_path):
 def _array_files(step_dir):
   files = [f for f in glob.glob(os.path.join(step_dir, "state", "**", "*"), recursive=True)
            if os.path.isfile(f) and f"{os.sep}d{os.sep}" in f]
-  return sorted(files, key=os.path.getsize)
+  return [pathlib.Path(f) for f in sorted(files, key=os.path.getsize)]
 
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
@@ -152,9 +153,8 @@ def test_truncated_array_file_fails_clearly_and_fallback_uses_the_previous_step(
   directory, result, seen = saved
   directory = _copy(directory, tmp_path)
   for f in _array_files(directory / "10"):  # cut every array data file to a third
-    data = open(f, "rb").read()
-    with open(f, "wb") as out:
-      out.write(data[: len(data) // 3])
+    data = f.read_bytes()
+    f.write_bytes(data[: len(data) // 3])
   c = ck.Checkpointer(directory)
   with pytest.raises(ck.CheckpointCorruptError, match=r"(?s)10: arrays cannot be read.*fallback=True"):
     c.restore(_target(), META)
@@ -176,9 +176,9 @@ def test_flipped_bit_and_truncated_json_fail_clearly(saved, tmp_path):
   directory = _copy(saved[0], tmp_path)
   c = ck.Checkpointer(directory)
   for f in _array_files(directory / "10"):  # flip one bit in the middle of every array file
-    data = bytearray(open(f, "rb").read())
+    data = bytearray(f.read_bytes())
     data[len(data) // 2] ^= 0x10
-    open(f, "wb").write(bytes(data))
+    f.write_bytes(bytes(data))
   with pytest.raises(ck.CheckpointCorruptError, match=r"checkpoint .*10"):
     c.restore(_target(), META, step=10)
   manifest = directory / "5" / "manifest" / "metadata"
@@ -363,6 +363,7 @@ def test_sigkill_at_random_moments_leaves_a_checkpoint_that_restores(tmp_path):
       proc.send_signal(signal.SIGKILL)
     saved_lines = [line for line in proc.stdout.read().splitlines() if line.startswith("saved")]
     assert proc.wait(timeout=60) == -signal.SIGKILL
+    proc.stdout.close()
     last_saved = int((saved_lines or [first])[-1].split()[1])
     reported.append(last_saved)
     leftovers.append(sorted(p for p in os.listdir(directory) if not p.isdigit() and not p.startswith("_")))
@@ -387,6 +388,7 @@ def test_sigkill_at_random_moments_leaves_a_checkpoint_that_restores(tmp_path):
   assert verify.stdout.split() == ["verified", *map(str, steps)]
 
 
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # as above
 def test_read_only_reader_never_touches_a_run_in_progress(saved, tmp_path):
   """A reader (plot / render script) opened while a run is saving must not delete the
   run's unfinished step, its trash or a damaged step; it restores and refuses to save."""
