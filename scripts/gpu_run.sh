@@ -6,14 +6,14 @@
 # of 16 MiB, so checkpoints stay out of /tmp/res (in /tmp/ckpt). The GPU image has jax 0.11 but no
 # MuJoCo: carry the wheels (see gpu_session.sh for the pip download line) in .whl.
 #
-# What is still to run, one device call (<= 600 s) per line, most valuable first:
-#   bash scripts/gpu_run.sh ch5_20_kdpp bench_pref finger cap   # issue 2's last rows; hand timings
+# What is still to run, one device call (<= 600 s) per line, most valuable first (docs/gpu.md):
+#   CAP_TUNED_S=200 bash scripts/gpu_run.sh ch5_20_kdpp bench_pref finger cap_tuned   # issue 2; hand timings
 #   bash scripts/gpu_run.sh ch5_20_rest                         # KLSPE, KLSPI at 20 DOF × 100
 #   SEEDS=50 bash scripts/gpu_run.sh ch5_40_klspi               # then SEED_OFFSET=50; likewise klspe;
 #       python scripts/ch5_study.py merge --inputs A,B --out C joins the halves
 #   bash scripts/gpu_run.sh linear_bench fig4_4                 # chapter 4 at thesis size
 #   LINEAR_DOFS=3,4 bash scripts/gpu_run.sh fig4_6
-#   bash scripts/gpu_run.sh cap_tuned                           # the cap's searched settings, GPU time
+#   bash scripts/gpu_run.sh cap                                 # the cap at the thesis's settings
 # A cold start costs ~250 s of the session's 30 device minutes and the machine goes back
 # 30 s after a call: make the next call at once, or put everything in one.
 set -u
