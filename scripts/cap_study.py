@@ -163,12 +163,14 @@ def thesis_hparams(args) -> HParams:
   return hp._replace(**{k: v for k, v in overrides.items() if v is not None})
 
 
-def learner_settings(args, config: TrainConfig) -> dict:
-  """The preset's KDPP options (thesis: zero prior, feature ridge) with capacity C."""
-  settings = dict(get_preset(args.preset, 20).learner)
-  settings["capacity"] = args.capacity or config.iterations * config.samples_per_iteration
-  if args.prior is not None:
-    settings["prior"] = args.prior
+def learner_settings(preset: str, config: TrainConfig, capacity: int | None = None,
+                     prior: str | None = None) -> dict:
+  """The preset's KDPP options (thesis: zero prior, feature ridge) with capacity C
+  (default T·I·J, so the dictionary never fills) and, if given, another prior."""
+  settings = dict(get_preset(preset, 20).learner)
+  settings["capacity"] = capacity or config.iterations * config.samples_per_iteration
+  if prior is not None:
+    settings["prior"] = prior
   return settings
 
 
@@ -214,7 +216,7 @@ def build_variant(name: str, args) -> Variant:
   """Env, learner, `TrainConfig`, trainer and the seeds' sweep of one variant."""
   env = StepOnce(envs_mjx.make_env("bottle_cap", touch=VARIANTS[name]))
   config = TrainConfig(iterations=args.iterations, rollouts=args.rollouts, steps=args.steps)
-  learner = kdpp(env.spec, **learner_settings(args, config))
+  learner = kdpp(env.spec, **learner_settings(args.preset, config, args.capacity, args.prior))
   params = env_params_for(env, args.reward_scale, args.touch_scale)
   sweep = make_sweep(thesis_hparams(args), seeds=range(args.seed_offset, args.seed_offset + args.reps))
   extra = dict(variant=name, touch=VARIANTS[name], reward_scale=args.reward_scale, touch_scale=args.touch_scale)

@@ -127,7 +127,6 @@ def parse_args(argv=None):
   p.add_argument("--touch-scale", type=float, default=1.0)
   p.add_argument("--out", default=None, help="folder for cap_tune.json")
   args = p.parse_args(argv)
-  args.capacity = None  # cap_study.learner_settings: T·I·J, never full
   for name in ("seeds", "iterations", "rollouts", "steps"):
     if getattr(args, name) < 1:
       p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
@@ -135,7 +134,8 @@ def parse_args(argv=None):
     args.configs = parse_grid(args.grid)
     args.seed_list = list(range(args.seed_offset, args.seed_offset + args.seeds))
     # the n >= 20 row: I = 10 as in §5.3.1
-    args.sweep = config_sweep(get_preset(args.preset, 20).hparams, args.configs, args.seed_list)
+    args.base_hparams = get_preset(args.preset, 20).hparams
+    args.sweep = config_sweep(args.base_hparams, args.configs, args.seed_list)
   except ValueError as e:  # before anything compiles
     p.error(str(e))
   return args
@@ -145,7 +145,7 @@ def main(argv=None) -> dict:
   args = parse_args(argv)
   seeds, sweep = args.seed_list, args.sweep
   config = TrainConfig(iterations=args.iterations, rollouts=args.rollouts, steps=args.steps)
-  learner_options = learner_settings(args, config)
+  learner_options = learner_settings(args.preset, config, prior=args.prior)
   env = StepOnce(envs_mjx.make_env("bottle_cap", touch=not args.notouch))
   learner = kdpp(env.spec, **learner_options)
   trainer = make_trainer(env, learner, config, env_params_for(env, 1.0, args.touch_scale))
@@ -165,8 +165,8 @@ def main(argv=None) -> dict:
   print_rows(rows)
   summary = dict(device=device_name(), jax=jax.__version__, argv=sys.argv[1:] if argv is None else list(argv),
                  base=args.preset, learner=learner_options,
-                 base_hparams=get_preset(args.preset, 20).hparams._asdict(), touch=not args.notouch,
-                 iterations=args.iterations, rollouts=args.rollouts, steps=args.steps, compile_s=compile_s, run_s=run_s, rows=rows)
+                 base_hparams=args.base_hparams._asdict(), touch=not args.notouch, iterations=args.iterations,
+                 rollouts=args.rollouts, steps=args.steps, compile_s=compile_s, run_s=run_s, rows=rows)
   if args.out:
     os.makedirs(args.out, exist_ok=True)
     write_json(os.path.join(args.out, "cap_tune.json"), summary)
