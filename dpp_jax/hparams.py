@@ -42,6 +42,8 @@ class HParams(NamedTuple):
       [d_s]).
     action_bandwidth: bandwidth ρ > 0 on the action encoding (scalar or [d_a]).
     beta: learning rate β ∈ (0, 1] of the iterative (LSPE-type) updates.
+    learning_rate: step size > 0 of the gradient-trained learners (`learners.deep`):
+      each optimiser update is scaled by −learning_rate, so it sweeps like η.
   """
 
   eta: ArrayLike = 0.01
@@ -52,6 +54,7 @@ class HParams(NamedTuple):
   state_bandwidth: ArrayLike = 0.7
   action_bandwidth: ArrayLike = 1.0
   beta: ArrayLike = 1.0
+  learning_rate: ArrayLike = 1e-3
 
   def as_arrays(self, dtype=None) -> "HParams":
     """The same hyperparameters as jnp arrays (float32 unless x64 is on)."""
@@ -71,6 +74,7 @@ _RANGES: dict[str, tuple[Any, str]] = {
   "state_bandwidth": (lambda v: v > 0, "state_bandwidth > 0"),
   "action_bandwidth": (lambda v: v > 0, "action_bandwidth > 0"),
   "beta": (lambda v: (v > 0) & (v <= 1), "0 < beta <= 1"),
+  "learning_rate": (lambda v: v > 0, "learning_rate > 0"),
 }
 
 
