@@ -5,6 +5,7 @@ switches: KL term (`target="dpp"` vs `"greedy"`) × update (`"one_shot"` vs `"it
 """
 
 from dpp_jax.learners.base import Learner
+from dpp_jax.learners.deep import DeepConfig, DeepState, deep_dpp, deep_fqi
 from dpp_jax.learners.kdpp import KDPPConfig, KDPPState, kdpp
 from dpp_jax.learners.kernel import KernelConfig, KernelState, kernel_learner
 from dpp_jax.learners.klspe import klspe
@@ -16,6 +17,7 @@ LEARNERS = {
   "kdpp": kdpp, "klspi": klspi, "klspe": klspe,  # kernel dictionary (chapter 5)
   "sadpp": sadpp, "lspi": lspi, "lspe": lspe,  # RBF grid, global update (chapter 3)
   "ludpp": ludpp, "lulspi": lulspi,  # RBF grid, local update (chapter 4)
+  "deep_dpp": deep_dpp, "deep_fqi": deep_fqi,  # MLP trained with optax (learners/deep.py)
 }
 KERNEL_ALGOS = ("kdpp", "klspi", "klspe")
 GRID_ALGOS = ("sadpp", "lspi", "lspe", "ludpp", "lulspi")
@@ -28,7 +30,7 @@ def make_learner(name: str, spec, **config):
 
 
 __all__ = [
-  "DualState", "GRID_ALGOS", "KDPPConfig", "KDPPState", "KERNEL_ALGOS", "KernelConfig", "KernelState", "LEARNERS",
-  "LUDPPConfig", "LUDPPState", "Learner", "LinearConfig", "PrimalState", "kdpp", "kernel_learner", "klspe", "klspi",
+  "DeepConfig", "DeepState", "DualState", "GRID_ALGOS", "KDPPConfig", "KDPPState", "KERNEL_ALGOS", "KernelConfig", "KernelState", "LEARNERS",
+  "LUDPPConfig", "LUDPPState", "Learner", "LinearConfig", "PrimalState", "deep_dpp", "deep_fqi", "kdpp", "kernel_learner", "klspe", "klspi",
   "linear_learner", "local_learner", "lspe", "lspi", "ludpp", "lulspi", "make_learner", "sadpp",
 ]
