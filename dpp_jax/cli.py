@@ -46,6 +46,7 @@ HPARAM_FLAGS = {
   "state-bandwidth": "state_bandwidth",
   "action-bandwidth": "action_bandwidth",
   "beta": "beta",
+  "learning-rate": "learning_rate",
 }
 
 
@@ -81,6 +82,12 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--capacity", type=int, help="kernel dictionary capacity C")
   p.add_argument("--ridge", choices=["feature", "sor"], help="KDPP ridge form")
   p.add_argument("--prior", choices=["zero", "mean", "min"], help="kernel learners: the value of Ψ away from data")
+  p.add_argument("--regularizer", choices=["sigma2_n", "sigma2"],
+                 help="kernel learners: ridge scale σ²·N (Alg. 4 line 13) or σ² (eqs. 5.1-5.3)")
+  p.add_argument("--stop-at-success", action="store_true",
+                 help="the thesis's protocol: a run keeps its state from its first successful test on")
+  p.add_argument("--keep-best", action="store_true",
+                 help="keep the policy of the best test so far in the state (and checkpoints)")
   p.add_argument("--rbf-per-dim", type=int, default=9, help="RBF-grid learners: centres per state dimension (default 9)")
   p.add_argument("--solver", choices=["primal", "dual"], default="primal",
                  help="sadpp/lspi/lspe: primal (M x M) or exact dual (N x N, any grid size, eq. 5.2); "
@@ -114,6 +121,11 @@ def build_env(args):
 
 def learner_options(args, env, preset, train_cfg) -> dict:
   """The static learner configuration from the preset and the flags of the algorithm's family."""
+  if args.algo not in learner_registry.KERNEL_ALGOS:
+    for flag in ("capacity", "ridge", "prior", "regularizer"):
+      if getattr(args, flag) is not None:
+        raise ValueError(f"--{flag} applies to the kernel learners ({', '.join(learner_registry.KERNEL_ALGOS)}), "
+                         f"not to {args.algo}")
   if args.algo in learner_registry.GRID_ALGOS:
     from dpp_jax.features import default_grid
 
@@ -125,8 +137,10 @@ def learner_options(args, env, preset, train_cfg) -> dict:
       if args.solver == "dual":
         options["capacity"] = train_cfg.buffer_capacity
     return options
+  if args.algo in ("deep_dpp", "deep_fqi"):
+    return {}  # the MLP's static defaults (learners/deep.py); its step size is --learning-rate
   options = dict(preset.learner)
-  for name in ("capacity", "ridge", "prior"):
+  for name in ("capacity", "ridge", "prior", "regularizer"):
     if getattr(args, name) is not None:
       options[name] = getattr(args, name)
   return options
@@ -139,6 +153,7 @@ def main(argv=None) -> int:
     train_cfg = dataclasses.replace(
       preset.train,
       **{k: v for k, v in dict(iterations=args.iterations, rollouts=args.rollouts, steps=args.steps).items() if v is not None},
+      stop_at_success=args.stop_at_success, keep_best=args.keep_best,
     )
     grid, base = {}, preset.hparams
     for flag, field in HPARAM_FLAGS.items():
@@ -225,6 +240,8 @@ def main(argv=None) -> int:
     "checkpoint_dir": None if checkpointer is None else checkpointer.directory,
     "resumed_from": None if resumed is None else resumed.step,
   }
+  if "best_success" in metrics:
+    summary["best_policy_success_final_rate"] = float(np.asarray(metrics["best_success"], bool)[:, -1].mean())
   if "dictionary_size" in metrics:
     summary["final_dictionary_size_mean"] = float(np.asarray(metrics["dictionary_size"])[:, -1].mean())
     summary["dictionary_full_runs"] = int(np.asarray(metrics["dictionary_full"], bool).any(axis=1).sum())

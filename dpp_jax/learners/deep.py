@@ -361,7 +361,7 @@ def fit(state: DeepState, buffer: Buffer, batch: Transitions, hparams: HParams, 
     return targets(psi_k(rows.obs), rows.action, rows.reward, psi_k(rows.next_obs), hparams, config.target)
 
   y = _rows_map(rows_target, buffer, chunk, dtype)
-  valid = (jnp.arange(buffer.capacity) < buffer.size).astype(dtype)
+  valid = (jnp.arange(buffer.capacity, dtype=jnp.int32) < buffer.size).astype(dtype)
   count = jnp.maximum(jnp.sum(valid), 1.0)
   y_mean = jnp.sum(valid * y) / count
   y_std = jnp.sqrt(jnp.maximum(jnp.sum(valid * (y - y_mean) ** 2) / count, 0.0))
