@@ -88,6 +88,25 @@ def summarise_runs(metrics: Mapping[str, np.ndarray]) -> dict:
   return out
 
 
+def summarise_grid(metrics: Mapping[str, np.ndarray], sweep) -> list[dict]:
+  """`summarise_runs` per grid point of a `Sweep` (runs r // S), each row with its
+  ``grid`` values, the runs that needed solve jitter and the success at the last
+  iteration of the best-policy snapshot where the run kept one."""
+  points: dict[tuple, list[int]] = {}
+  for r, point in enumerate(sweep.grid):
+    points.setdefault(tuple(sorted(point.items())), []).append(r)
+  rows = []
+  for point, idx in points.items():
+    group = {k: np.asarray(v)[idx] for k, v in metrics.items()}
+    row = dict(grid=dict(point), **summarise_runs(group))
+    jitter = np.asarray(group.get("solve_jitter", np.zeros(1)))
+    row["jitter_runs"] = int((jitter > 0).reshape(len(idx), -1).any(axis=1).sum()) if jitter.ndim == 2 else 0
+    if "best_success" in group:
+      row["best_success_final"] = float(np.asarray(group["best_success"], bool)[:, -1].mean())
+    rows.append(row)
+  return rows
+
+
 def _cell(value):
   value = np.asarray(value)
   if value.dtype == bool:

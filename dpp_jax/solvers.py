@@ -13,6 +13,8 @@ the normal equations do not.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
@@ -32,28 +34,87 @@ def spd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
   return jsl.cho_solve((factor, True), b)
 
 
-def masked_ridge_solve(gram_matrix, rhs, reg, mask=None):
-  """θ = (G + reg·I)^{-1} b, with features outside `mask` pinned to θ = 0.
+# Relative diagonal jitter tried, in order, when a solve comes out non-finite: each level
+# times the mean diagonal of the used block. Level 0 is the exact system, so a solve that
+# succeeds is bit-for-bit the unjittered one. float32 Cholesky of a Gram matrix whose
+# condition number exceeds ~1/eps (1.2e-7) is not positive definite in rounding; 1e-6 of
+# the mean diagonal bounds the condition number near 1e6 (docs/algorithms.md, "Solves").
+JITTER_LEVELS = (0.0, 1e-6, 1e-5, 1e-4, 1e-3)
+
+
+class Solution(NamedTuple):
+  """A masked solve's result. Failure is data (lineax's convention): a vmapped sweep
+  records which runs needed jitter instead of dying.
+
+  Attributes:
+    x: [M] the solution (0 off the mask; non-finite if every jitter level failed).
+    jitter: [] the relative jitter level used (0 for the exact system).
+  """
+
+  x: jax.Array
+  jitter: jax.Array
+
+
+def _masked_system(matrix, rhs, mask, reg, penalty):
+  """A_used + reg·P_used with a unit diagonal on unused features, and b_used."""
+  m = matrix.shape[0]
+  used = jnp.ones((m,), matrix.dtype) if mask is None else mask.astype(matrix.dtype)
+  outer = used[:, None] * used[None, :]
+  eye = jnp.eye(m, dtype=matrix.dtype)
+  p = eye if penalty is None else penalty
+  a = (matrix + reg * p) * outer + jnp.diag(1 - used)
+  return a, rhs * used, used
+
+
+def masked_solve(matrix, rhs, mask=None, reg=0.0, *, penalty=None, symmetric: bool = True,
+                 jitter_levels=JITTER_LEVELS) -> Solution:
+  """x = (A + reg·P)⁻¹ b restricted to the `mask`ed features, x = 0 on the others.
+
+  The one masked solve of the library: the ridge regressions (eq. 3.23, Alg. 4 lines
+  13–15, their kernel forms eqs. 5.3–5.7) call it with a symmetric A = ΦᵀΦ; LSTD-Q and
+  its kernel and local forms with the non-symmetric A = Φᵀ(Φ − γΦ'_π).
+
+  Unused features have zero rows and columns in A; a unit diagonal there keeps the system
+  non-singular and gives x = 0 exactly on them, whatever `reg` is (σ = 0 included). When
+  the solve comes out non-finite (an indefinite float32 Cholesky factor, a singular LU),
+  it is retried with ``level · mean(diag A_used) · I`` added, for the levels of
+  `jitter_levels` in turn (`JITTER_LEVELS`); the level used is returned.
 
   Args:
-    gram_matrix: [M, M] Σ_n w_n φ_n φ_nᵀ.
-    rhs: [M] Σ_n w_n y_n φ_n.
-    reg: scalar regulariser (σ²·N for Alg. 4).
-    mask: optional [M] bool of used features. Unused features have zero rows/columns
-      in the Gram matrix; a unit diagonal there keeps A positive definite and gives
-      θ = 0 exactly on them, whatever `reg` is (σ = 0 included).
+    matrix: [M, M] A (zero rows/columns off the mask).
+    rhs: [M] b.
+    mask: optional [M] bool of used features.
+    reg: scalar regulariser λ (σ²·N for Alg. 4).
+    penalty: optional [M, M] P (default I; K_DD for the subset-of-regressors ridge).
+    symmetric: Cholesky (A + λP symmetric positive definite) or LU with pivoting.
+    jitter_levels: static tuple of relative jitter levels, the first tried first.
 
   Returns:
-    θ: [M].
+    `Solution(x [M], jitter [])`.
   """
-  m = gram_matrix.shape[0]
-  if mask is None:
-    a = gram_matrix + reg * jnp.eye(m, dtype=gram_matrix.dtype)
-  else:
-    used = mask.astype(gram_matrix.dtype)
-    a = gram_matrix * (used[:, None] * used[None, :]) + jnp.diag(reg * used + (1 - used))
-    rhs = rhs * used
-  return spd_solve(a, rhs)
+  a, b, used = _masked_system(matrix, rhs, mask, reg, penalty)
+  scale = jnp.sum(jnp.diagonal(a) * used) / jnp.maximum(jnp.sum(used), 1.0)
+  levels = jnp.asarray(jitter_levels, a.dtype)
+
+  def attempt(level):
+    aj = a + (level * scale) * jnp.diag(used)
+    return spd_solve(aj, b) if symmetric else jnp.linalg.solve(aj, b)
+
+  def retry(carry):
+    k, _ = carry
+    return k + 1, attempt(levels[k + 1])
+
+  def failed(carry):
+    k, x = carry
+    return (k + 1 < levels.shape[0]) & ~jnp.all(jnp.isfinite(x))
+
+  k, x = jax.lax.while_loop(failed, retry, (jnp.zeros((), jnp.int32), attempt(levels[0])))
+  return Solution(x=x, jitter=levels[k])
+
+
+def masked_ridge_solve(gram_matrix, rhs, reg, mask=None):
+  """θ = (G + reg·I)⁻¹ b with features outside `mask` pinned to 0: `masked_solve`'s x."""
+  return masked_solve(gram_matrix, rhs, mask, reg).x
 
 
 def ridge_primal(phi, y, sigma, weights=None):

@@ -13,6 +13,17 @@ One iteration k:
 The T iterations are a `lax.scan`; static configuration (T, I, J) is closed over and
 `hparams` is a pytree of arrays, so `jax.vmap(train)` sweeps seeds and hyperparameters.
 
+Keeping what a run has learned (both off by default, both inside the compiled scan, so a
+vmapped sweep stays one program):
+  - `TrainConfig.stop_at_success`: the thesis's protocol (§5.2.1, "learning is deemed
+    finished" at the first successful test). From the iteration after its first success a
+    run carries its learner state and buffer unchanged and repeats that iteration's
+    metrics, with ``stopped`` = 1; its success at the last iteration is then its success
+    at some iteration, the statistic the thesis reports.
+  - `TrainConfig.keep_best`: the learner's `snapshot` of the best test reward so far, in
+    `TrainState.best` (saved by the checkpoints); metrics ``best_test_reward``,
+    ``best_success`` and ``best_iteration``. Learning itself is unchanged.
+
 For progress reporting and checkpointing, `make_trainer` exposes the same loop as
 `init` + `run(state, hparams, num_iterations)` chunks: running chunks back to back
 gives exactly the arrays of one `train` call.
@@ -25,12 +36,13 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from dpp_jax import operators
 from dpp_jax.buffer import Buffer, Transitions, buffer_add, buffer_init
 from dpp_jax.env import Env
 from dpp_jax.hparams import HParams, check_positive_int, validate_hparams
-from dpp_jax.learners.base import Learner
+from dpp_jax.learners.base import Learner, policy_snapshot
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,17 +54,26 @@ class TrainConfig:
     rollouts: I, exploration rollouts per iteration.
     steps: J, steps per rollout (and of the greedy test rollout).
     random_first_iteration: explore uniformly at random in iteration 0 (§5.1.4).
+
+    stop_at_success: hold a run's state from its first successful test on (module
+      docstring).
+    keep_best: keep the policy of the best test so far in `TrainState.best`.
   """
 
   iterations: int = 50
   rollouts: int = 5
   steps: int = 100
   random_first_iteration: bool = True
+  stop_at_success: bool = False
+  keep_best: bool = False
 
   def __post_init__(self):
     check_positive_int("iterations", self.iterations)
     check_positive_int("rollouts", self.rollouts)
     check_positive_int("steps", self.steps)
+    for name in ("random_first_iteration", "stop_at_success", "keep_best"):
+      if not isinstance(getattr(self, name), bool):
+        raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
 
   @property
   def samples_per_iteration(self) -> int:
@@ -63,13 +84,42 @@ class TrainConfig:
     return self.iterations * self.samples_per_iteration
 
 
+class BestPolicy(NamedTuple):
+  """The best test so far (`TrainConfig.keep_best`).
+
+  Attributes:
+    policy: `Learner.snapshot` of the learner state whose greedy test scored best.
+    test_reward: [] that test reward (−inf before the first test; NaN never counts).
+    iteration: int32 [] its iteration (−1 before the first test).
+  """
+
+  policy: Any
+  test_reward: jax.Array
+  iteration: jax.Array
+
+
+class Held(NamedTuple):
+  """The stopping protocol's carry (`TrainConfig.stop_at_success`).
+
+  Attributes:
+    stopped: bool [] the run has succeeded; its state no longer changes.
+    metrics: the metrics of its first successful iteration, repeated while stopped.
+  """
+
+  stopped: jax.Array
+  metrics: dict
+
+
 class TrainState(NamedTuple):
-  """Everything a run carries from one iteration to the next."""
+  """Everything a run carries from one iteration to the next (`best` and `held` are None
+  unless `TrainConfig.keep_best` / `stop_at_success` ask for them)."""
 
   learner_state: Any
   buffer: Buffer
   key: jax.Array
   iteration: jax.Array  # int32 [], iterations done
+  best: BestPolicy | None = None
+  held: Held | None = None
 
 
 class Trainer(NamedTuple):
@@ -108,6 +158,23 @@ def rollout(env: Env, params, policy_logits_fn, key, num_steps: int, greedy: boo
   return traj, final_state
 
 
+def exploration_logits(psi, hparams: HParams, uniform):
+  """[A] logits of the exploration policy: η_explore·Ψ(s, ·) (soft-max exploration,
+  eqs. 3.26, 5.9), or 0 (uniform, π^random of §5.1.4) when `uniform`."""
+  return jnp.where(uniform, jnp.zeros_like(psi), hparams.eta_explore * psi)
+
+
+def test_score(rewards, metric: str):
+  """The greedy test rollout's score from its [J] rewards: the last step's reward
+  (``"last"``, §5.2.1: "the reward from a test rollout of the last state") or their sum
+  (``"sum"``, §3.3)."""
+  if metric == "last":
+    return rewards[-1]
+  if metric == "sum":
+    return jnp.sum(rewards)
+  raise ValueError(f"test_metric must be 'last' or 'sum', got {metric!r}")
+
+
 def initial_state(learner: Learner, key, hparams: HParams, buffer_capacity: int, obs_size: int, state_type=None):
   """A run's state before iteration 0: the learner's init, an empty buffer, the run key.
 
@@ -137,6 +204,44 @@ def iteration_metrics(fit_metrics: dict, test_reward, batch: Transitions, spec, 
   return metrics
 
 
+def initial_best(learner: Learner, learner_state) -> BestPolicy:
+  """No test yet: reward −inf, iteration −1, the initial state's snapshot."""
+  dtype = jnp.result_type(float)
+  return BestPolicy(policy_snapshot(learner, learner_state), jnp.full((), -jnp.inf, dtype), jnp.full((), -1, jnp.int32))
+
+
+def update_best(learner: Learner, best: BestPolicy, learner_state, metrics: dict, success_threshold):
+  """The best policy after this iteration's test (strictly better replaces: the first of
+  equal tests is kept) and its metrics."""
+  reward = metrics["test_reward"]
+  better = reward > best.test_reward  # False for NaN
+  snapshot = policy_snapshot(learner, learner_state)
+  best = BestPolicy(
+    policy=jax.tree.map(lambda new, old: jnp.where(better, new, old), snapshot, best.policy),
+    test_reward=jnp.where(better, reward, best.test_reward),
+    iteration=jnp.where(better, metrics["iteration"], best.iteration).astype(jnp.int32),
+  )
+  metrics = dict(metrics, best_test_reward=best.test_reward, best_success=best.test_reward > success_threshold,
+                 best_iteration=best.iteration)
+  return best, metrics
+
+
+def hold_after_success(old: TrainState, new: TrainState, metrics: dict) -> tuple[TrainState, dict]:
+  """The stopping protocol: a run that had succeeded before this iteration keeps its
+  learner state, buffer and best policy, and reports its held metrics again."""
+  stopped = old.held.stopped
+
+  def keep(old_tree, new_tree):
+    return jax.tree.map(lambda o, n: jnp.where(stopped, o, n), old_tree, new_tree)
+
+  reported = keep(old.held.metrics, metrics)
+  reported["iteration"] = metrics["iteration"]
+  held = Held(stopped=stopped | metrics["success"], metrics=reported)
+  state = new._replace(learner_state=keep(old.learner_state, new.learner_state), buffer=keep(old.buffer, new.buffer),
+                       best=None if new.best is None else keep(old.best, new.best), held=held)
+  return state, dict(reported, stopped=stopped)
+
+
 def make_trainer(env: Env, learner: Learner, config: TrainConfig, env_params: Any = None) -> Trainer:
   """Builds `init`, `run` and `train` for one environment, learner and static config."""
   if not isinstance(config, TrainConfig):
@@ -147,9 +252,7 @@ def make_trainer(env: Env, learner: Learner, config: TrainConfig, env_params: An
 
   def collect(learner_state, hparams, key, uniform):
     def logits_fn(obs):
-      psi = learner.preferences(learner_state, hparams, obs)
-      # Soft-max exploration (eq. 5.9): logits η_explore·Ψ; uniform at iteration 0.
-      return jnp.where(uniform, jnp.zeros_like(psi), hparams.eta_explore * psi)
+      return exploration_logits(learner.preferences(learner_state, hparams, obs), hparams, uniform)
 
     keys = jax.random.split(key, num_rollouts)
     traj, _ = jax.vmap(lambda k: rollout(env, params, logits_fn, k, num_steps, greedy=False))(keys)
@@ -158,13 +261,10 @@ def make_trainer(env: Env, learner: Learner, config: TrainConfig, env_params: An
   def test(learner_state, hparams, key):
     logits_fn = lambda obs: learner.preferences(learner_state, hparams, obs)  # noqa: E731
     traj, _ = rollout(env, params, logits_fn, key, num_steps, greedy=True)
-    if spec.test_metric == "last":
-      test_reward = traj.reward[-1]
-    else:
-      test_reward = jnp.sum(traj.reward)
-    return test_reward, traj
+    return test_score(traj.reward, spec.test_metric), traj
 
-  def iteration(hparams, state: TrainState, _):
+  def learn(hparams, state: TrainState):
+    """One iteration of the loop (module docstring, 1–4) and the best-policy update."""
     key, key_collect, key_test = jax.random.split(state.key, 3)
     uniform = jnp.logical_and(config.random_first_iteration, state.iteration == 0)
     batch = collect(state.learner_state, hparams, key_collect, uniform)
@@ -172,15 +272,41 @@ def make_trainer(env: Env, learner: Learner, config: TrainConfig, env_params: An
     learner_state, fit_metrics = learner.fit(state.learner_state, buffer, batch, hparams)
     test_reward, _ = test(learner_state, hparams, key_test)
     metrics = iteration_metrics(fit_metrics, test_reward, batch, spec, state.iteration)
-    new_state = TrainState(learner_state, buffer, key, state.iteration + 1)
+    best = state.best
+    if config.keep_best:
+      best, metrics = update_best(learner, best, learner_state, metrics, spec.success_threshold)
+    return state._replace(learner_state=learner_state, buffer=buffer, key=key, iteration=state.iteration + 1,
+                          best=best), metrics
+
+  def iteration(hparams, state: TrainState, _):
+    new_state, metrics = learn(hparams, state)
+    if config.stop_at_success:
+      return hold_after_success(state, new_state, metrics)
     return new_state, metrics
 
   def init(key, hparams: HParams) -> TrainState:
-    return initial_state(learner, key, hparams, config.buffer_capacity, spec.obs_size)
+    state = initial_state(learner, key, hparams, config.buffer_capacity, spec.obs_size)
+    if config.keep_best:
+      state = state._replace(best=initial_best(learner, state.learner_state))
+    if config.stop_at_success:
+      shapes = jax.eval_shape(lambda s: learn(hparams, s)[1], state)
+      zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+      state = state._replace(held=Held(stopped=jnp.zeros((), bool), metrics=zeros))
+    return state
 
   def run(state: TrainState, hparams: HParams, num_iterations: int):
-    """Runs `num_iterations` (a static int) more iterations; metrics are [num_iterations]."""
+    """Runs `num_iterations` (a static int) more iterations; metrics are [num_iterations].
+
+    Raises ValueError when the state's iteration is concrete and the run would pass the
+    T iterations whose samples the buffer was sized for (their rows would overwrite the
+    last ones)."""
     validate_hparams(hparams)
+    check_positive_int("num_iterations", num_iterations)
+    if not isinstance(state.iteration, jax.core.Tracer):
+      done = int(np.max(np.asarray(state.iteration)))
+      if done + num_iterations > config.iterations:
+        raise ValueError(f"num_iterations={num_iterations} after {done} iterations passes the "
+                         f"{config.iterations} iterations this trainer's buffer holds (TrainConfig.iterations)")
     return jax.lax.scan(lambda s, x: iteration(hparams, s, x), state, None, length=num_iterations)
 
   def train(key, hparams: HParams):

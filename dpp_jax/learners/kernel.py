@@ -86,7 +86,7 @@ from dpp_jax.env import EnvSpec
 from dpp_jax.hparams import HParams, check_positive_int
 from dpp_jax.kernels import gaussian_kernel_matrix
 from dpp_jax.learners.base import Learner
-from dpp_jax.solvers import HIGHEST, masked_ridge_solve
+from dpp_jax.solvers import HIGHEST, Solution, masked_solve
 
 Target = Literal["dpp", "greedy"]
 Update = Literal["one_shot", "iterative"]
@@ -123,6 +123,12 @@ class KernelConfig:
       ΦᵀΦ'_π depends on the greedy policy at s', which changes every iteration, so it is
       recomputed every iteration (O(N·C²)) whatever `gram` says.
     gram_window: new dictionary columns are gathered in windows of this static width.
+    regularizer: the scale λ of the ridge term. ``"sigma2_n"``: λ = σ²·N, Alg. 4 line 13
+      and the 1/N-normalised loss of eq. 3.22. ``"sigma2"``: λ = σ², as eqs. 3.23 and
+      5.1–5.3 print it ([K + σ²I]⁻¹). The thesis writes both; with σ = 0.1 and N = 25 000
+      reused samples they differ by a factor N (λ = 250 against 0.01), which is the
+      difference between a fit shrunk to the prior and a near-interpolation
+      (docs/results.md, the reading study).
   """
 
   capacity: int = 1024
@@ -130,6 +136,7 @@ class KernelConfig:
   gram: Literal["incremental", "full"] = "incremental"
   gram_window: int = 64
   prior: Literal["zero", "mean", "min"] = "mean"
+  regularizer: Literal["sigma2_n", "sigma2"] = "sigma2_n"
 
   def __post_init__(self):
     check_positive_int("capacity", self.capacity)
@@ -140,6 +147,8 @@ class KernelConfig:
     check_positive_int("gram_window", self.gram_window)
     if self.ridge not in ("feature", "sor"):
       raise ValueError(f"ridge must be 'feature' or 'sor', got {self.ridge!r}")
+    if self.regularizer not in ("sigma2_n", "sigma2"):
+      raise ValueError(f"regularizer must be 'sigma2_n' or 'sigma2', got {self.regularizer!r}")
 
 
 class KernelState(NamedTuple):
@@ -182,25 +191,6 @@ def make_config(config: KernelConfig | None, overrides: dict) -> KernelConfig:
   if config is None:
     return KernelConfig(**overrides)
   return dataclasses.replace(config, **overrides) if overrides else config
-
-
-def masked_solve(matrix, rhs, mask):
-  """x = A⁻¹ b for a general (non-symmetric) A restricted to the `mask`ed features.
-
-  Unused features have zero rows and columns in A; a unit diagonal there gives x = 0 on
-  them (the non-symmetric counterpart of `solvers.masked_ridge_solve`). LU with pivoting.
-
-  Args:
-    matrix: [M, M] A (its used block already regularised).
-    rhs: [M] b.
-    mask: [M] bool of used features.
-
-  Returns:
-    x: [M].
-  """
-  used = mask.astype(matrix.dtype)
-  a = matrix * (used[:, None] * used[None, :]) + jnp.diag(1 - used)
-  return jnp.linalg.solve(a, rhs * used)
 
 
 def kernel_learner(spec: EnvSpec, config: KernelConfig, *, target: Target, update: Update,
@@ -426,27 +416,18 @@ def kernel_learner(spec: EnvSpec, config: KernelConfig, *, target: Target, updat
     y_mean = sums.y_sum / jnp.maximum(sums.count, 1.0)
     return {"zero": jnp.zeros((), dtype()), "mean": y_mean, "min": sums.y_min}[config.prior]
 
-  def penalised(matrix, reg, dictionary: KernelDictionary):
-    """A + λP on the used block (P = I or K_DD, `KernelConfig.ridge`)."""
-    if config.ridge == "feature":
-      return matrix + reg * jnp.eye(capacity, dtype=matrix.dtype)
-    chol = dictionary.chol
-    return matrix + reg * jnp.matmul(chol, chol.T, precision=HIGHEST)
-
-  def solve(gram, phi_sum, sums: _Sums, offset, dictionary: KernelDictionary, hp: HParams):
-    """Step 3: α* of the regression or of LSTD-Q (module docstring)."""
-    reg = hp.sigma**2 * sums.count
+  def solve(gram, phi_sum, sums: _Sums, offset, dictionary: KernelDictionary, hp: HParams) -> Solution:
+    """Step 3: α* of the regression or of LSTD-Q (module docstring), one masked solve
+    with P = I or K_DD (`KernelConfig.ridge`)."""
+    reg = hp.sigma**2 * (sums.count if config.regularizer == "sigma2_n" else 1.0)
+    penalty = None
+    if config.ridge == "sor":
+      penalty = jnp.matmul(dictionary.chol, dictionary.chol.T, precision=HIGHEST)
     if lstd:
-      a = penalised(gram - hp.gamma * sums.cross, reg, dictionary)
-      return masked_solve(a, sums.phi_r - (1 - hp.gamma) * offset * phi_sum, dictionary.mask)
+      rhs = sums.phi_r - (1 - hp.gamma) * offset * phi_sum
+      return masked_solve(gram - hp.gamma * sums.cross, rhs, dictionary.mask, reg, penalty=penalty, symmetric=False)
     rhs = sums.phi_y - offset * phi_sum  # Φᵀ(y − b) = Φᵀy − b·Φᵀ1
-    if config.ridge == "feature":
-      return masked_ridge_solve(gram, rhs, reg, dictionary.mask)
-    used = dictionary.mask.astype(dtype())
-    chol = dictionary.chol
-    k_dd = jnp.matmul(chol, chol.T, precision=HIGHEST)
-    a = gram + reg * k_dd * (used[:, None] * used[None, :]) + jnp.diag(1 - used)
-    return jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(a), True), rhs * used)
+    return masked_solve(gram, rhs, dictionary.mask, reg, penalty=penalty)
 
   def fit(state: KernelState, buffer: Buffer, batch: Transitions, hparams: HParams):
     rho_s, _ = bandwidths(hparams)
@@ -458,7 +439,8 @@ def kernel_learner(spec: EnvSpec, config: KernelConfig, *, target: Target, updat
     else:
       gram, phi_sum = sums.gram, sums.phi_sum
     offset = prior(sums)
-    alpha = solve(gram, phi_sum, sums, offset, dictionary, hparams)
+    solution = solve(gram, phi_sum, sums, offset, dictionary, hparams)
+    alpha = solution.x
 
     # Step 4: the update (α of new slots is 0 in `state.alpha`, §5.1.4).
     if update == "iterative":
@@ -485,8 +467,17 @@ def kernel_learner(spec: EnvSpec, config: KernelConfig, *, target: Target, updat
       "dictionary_added": num_added,
       "bellman_error": bellman,
       "target_std": jnp.sqrt(jnp.maximum(sums.y_sq / jnp.maximum(sums.count, 1.0) - y_mean**2, 0.0)),
+      "solve_jitter": solution.jitter,
       "nan": ~finite,
     }
     return new_state, metrics
 
-  return Learner(name=name, init=init, preferences=preferences, fit=fit, config=config)
+  return Learner(name=name, init=init, preferences=preferences, fit=fit, config=config, snapshot=policy_part)
+
+
+def policy_part(state: KernelState) -> KernelState:
+  """The part of a kernel learner's state that `preferences` reads: the dictionary's points
+  and mask, the cached α·k_a and the prior; the [C, C] Gram and factor become [1, 1]."""
+  one = jnp.zeros((1, 1), state.gram.dtype)
+  return state._replace(dictionary=state.dictionary._replace(chol=one), gram=one,
+                        feature_sum=jnp.zeros((1,), state.gram.dtype))

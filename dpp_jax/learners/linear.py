@@ -62,7 +62,7 @@ from dpp_jax.env import EnvSpec
 from dpp_jax.features import RBFGrid
 from dpp_jax.hparams import HParams, check_positive_int
 from dpp_jax.learners.base import Learner
-from dpp_jax.solvers import HIGHEST, spd_solve
+from dpp_jax.solvers import HIGHEST, masked_solve
 
 Rule = Literal["sadpp", "lspi", "lspe"]
 Solver = Literal["primal", "dual"]
@@ -121,17 +121,6 @@ def map_rows(fn, rows, batch_size=None):
   if batch_size is None:
     return jax.vmap(fn)(rows)
   return jax.lax.map(fn, rows, batch_size=batch_size)
-
-
-def masked_solve(a, b, reg, w, symmetric: bool):
-  """x = (a + reg·I)⁻¹ b on the rows/columns with w = 1; x = 0 where w = 0.
-
-  Rows and columns with w = 0 are replaced by a unit diagonal (so σ = 0 works as long as
-  the valid block is non-singular). Cholesky when ``symmetric``, LU otherwise.
-  """
-  a = a * (w[:, None] * w[None, :]) + jnp.diag(reg * w + (1 - w))
-  b = b * w
-  return spd_solve(a, b) if symmetric else jnp.linalg.solve(a, b)
 
 
 def rms(x, w):
@@ -268,11 +257,11 @@ def primal_ops(grid: RBFGrid) -> _Ops:
 
   def ridge(state, buffer, chunk, y, reg):
     a, b = accumulate_system(phi_fn, grid.size, buffer, chunk, y)
-    return spd_solve(a + reg * jnp.eye(grid.size, dtype=a.dtype), b)
+    return masked_solve(a, b, None, reg).x
 
   def lstd(state, buffer, chunk, next_action, gamma, reg):
     a, b = accumulate_system(phi_fn, grid.size, buffer, chunk, buffer.data.reward, next_action, gamma)
-    return jnp.linalg.solve(a + reg * jnp.eye(grid.size, dtype=a.dtype), b)
+    return masked_solve(a, b, None, reg, symmetric=False).x
 
   return _Ops(init, prefs, ridge, lstd, lambda s: s.theta, lambda s, buffer, theta: PrimalState(theta))
 
@@ -309,14 +298,14 @@ def dual_ops(grid: RBFGrid, capacity: int) -> _Ops:
     data, w = padded(buffer)
     k = features.sample_gram(grid, data.obs, data.action, data.obs, data.action)
     y = jnp.pad(y, (0, capacity - buffer.capacity))
-    return masked_solve(k, y, reg, w, symmetric=True)
+    return masked_solve(k, y, w, reg, symmetric=True).x
 
   def lstd(state, buffer, chunk, next_action, gamma, reg):
     data, w = padded(buffer)
     next_action = jnp.pad(next_action, (0, capacity - buffer.capacity))
     k = features.sample_gram(grid, data.obs, data.action, data.obs, data.action)
     k_next = features.sample_gram(grid, data.next_obs, next_action, data.obs, data.action)
-    return masked_solve(k - gamma * k_next, data.reward, reg, w, symmetric=False)
+    return masked_solve(k - gamma * k_next, data.reward, w, reg, symmetric=False).x
 
   def with_weights(state, buffer, alpha):
     data, w = padded(buffer)

@@ -79,13 +79,12 @@ from dpp_jax.learners.linear import (
   accumulate_system,
   chunk_rows,
   map_rows,
-  masked_solve,
   mean_bellman_error,
   rms,
   rule_targets,
   valid_weights,
 )
-from dpp_jax.solvers import HIGHEST
+from dpp_jax.solvers import HIGHEST, masked_solve
 
 ActiveMode = Literal["iteration", "cumulative"]
 Targets = Literal["active", "residual"]
@@ -302,10 +301,10 @@ def local_learner(rule: Rule, spec: EnvSpec, config: LUDPPConfig | None = None, 
     rows = (data.obs, data.action)
     gram = active_sample_gram(grid, active, config.block, rows)
     if rule == "sadpp":
-      coef = masked_solve(gram, quantity, reg, w, symmetric=True)
+      coef = masked_solve(gram, quantity, w, reg, symmetric=True).x
     else:
       gram_next = active_sample_gram(grid, active, config.block, (data.next_obs, quantity), rows)
-      coef = masked_solve(gram - hparams.gamma * gram_next, reward, reg, w, symmetric=False)
+      coef = masked_solve(gram - hparams.gamma * gram_next, reward, w, reg, symmetric=False).x
     return active_weights_from_dual(grid, active, config.block, rows, coef * w)
 
   def init(key, hparams: HParams) -> LUDPPState:
@@ -356,10 +355,10 @@ def local_learner(rule: Rule, spec: EnvSpec, config: LUDPPConfig | None = None, 
       used = active.mask.astype(w.dtype)
       if rule == "sadpp":
         a, b = accumulate_system(phi_fn, capacity, buffer, chunk, quantity * w)
-        theta_active = masked_solve(a, b, reg, used, symmetric=True)
+        theta_active = masked_solve(a, b, used, reg, symmetric=True).x
       else:
         a, b = accumulate_system(phi_fn, capacity, buffer, chunk, reward, quantity, hparams.gamma)
-        theta_active = masked_solve(a, b, reg, used, symmetric=False)
+        theta_active = masked_solve(a, b, used, reg, symmetric=False).x
     finite = jnp.all(jnp.isfinite(theta_active))
     slots = jnp.where(active.mask & finite, active.index, m)  # out of range: dropped
     theta = state.theta.at[slots].set(theta_active, mode="drop")
