@@ -7,10 +7,32 @@ recompiling or editing anything. Every learner reads the fields it uses and igno
 the rest (Table 5.1: the algorithms differ in the KL term and the update type, not in
 their inputs).
 
-Validation runs on concrete values (Python scalars or arrays of any shape, e.g. a
-sweep's batch) before anything is traced; under a JAX transformation the values are
-tracers and cannot be checked, so `make_train`'s `train` validates what it can and the
-sweep helpers and the CLI validate the whole grid up front.
+What is checked (the same rules on the host and in a compiled program):
+
+  - each value is finite and in its field's range (`_RANGES`: η > 0, 0 < γ < 1, ...);
+  - AFTER the cast to the dtype the run computes in (`run_dtype()`: float32 unless x64
+    is on): a value valid in float64 may overflow to ∞ (η_explore = 1e39), round onto
+    a boundary (γ = 0.999999999 is 1.0 in float32, η = 1e-50 is 0) or be subnormal
+    (|v| < finfo.tiny, 1.2e-38 in float32; XLA flushes subnormals to 0), and is refused;
+  - the squares the learners form, σ² (the ridge σ²·N·I) and ρ² (kernels divide by ρ_d²),
+    must be finite and, when nonzero, normal: σ ≤ √max, ρ ≥ √tiny (1.8e19 and 1.1e-19 in
+    float32). Other products (η·Ψ, η_explore·Ψ) depend on the reward scale and are not
+    bounded here; a run whose numbers overflow raises the ``nan`` metric.
+
+`validate_hparams` checks concrete values (Python scalars or arrays of any shape, e.g. a
+sweep's batch) before anything is traced and raises a one-line ValueError naming the
+field and its allowed range. Under a JAX transformation the values are tracers, which it
+skips; for those, `hparams_violations(hparams)` computes the same checks inside the
+program as an int32 bitmask (bit i set: field ``HParams._fields[i]`` is invalid), meant
+to be returned as the metric ``invalid_hparams``; `raise_for_violations(metrics_or_mask)`
+turns a nonzero mask, fetched to the host, into the same ValueError::
+
+  mask = jax.jit(hparams_violations)(HParams(eta=-1.0).as_arrays())
+  raise_for_violations(mask)  # ValueError: eta is out of range ...: allowed eta > 0
+
+`check_hparams_shapes(hparams, spec, batch_shape)` checks the leaves' shapes against an
+environment (bandwidths scalar or one per state / action dimension, every other field
+scalar per run) before tracing.
 """
 
 from __future__ import annotations
@@ -19,6 +41,7 @@ import math
 from typing import Any, NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 ArrayLike = Any
@@ -78,30 +101,203 @@ _RANGES: dict[str, tuple[Any, str]] = {
 }
 
 
+# Fields whose square the learners form (σ²·N·I in the ridge; 1/ρ_d² in the kernels).
+_SQUARED = {"sigma": "sigma**2", "state_bandwidth": "state_bandwidth**2 (the kernels divide by it)",
+            "action_bandwidth": "action_bandwidth**2 (the kernels divide by it)"}
+
+
+def run_dtype(dtype=None) -> np.dtype:
+  """The float dtype a run computes in: `dtype`, else JAX's default (float32 unless x64)."""
+  return np.dtype(dtype if dtype is not None else jnp.result_type(float))
+
+
 def _is_traced(value: Any) -> bool:
   return isinstance(value, jax.core.Tracer)
 
 
-def validate_hparams(hparams: HParams) -> HParams:
-  """Raises ValueError naming the first out-of-range or non-finite hyperparameter.
+def _limits(dtype) -> tuple[float, float, float, float]:
+  """(tiny, max, √tiny, √max) of a float dtype, as Python floats."""
+  info = np.finfo(dtype)
+  tiny, big = float(info.tiny), float(info.max)
+  return tiny, big, math.sqrt(tiny), math.sqrt(big)
 
-  Tracers (values inside jit/vmap) are skipped: validate before transforming.
+
+def _valid(name: str, v, xp, dtype):
+  """Elementwise: `v` (already in `dtype`) is finite, in range, normal if nonzero, and
+  its square (for σ and the bandwidths) is finite and normal. `xp` is np or jnp."""
+  tiny, _, sqrt_tiny, sqrt_big = _limits(dtype)
+  predicate, _ = _RANGES[name]
+  mag = xp.abs(v)
+  ok = xp.isfinite(v) & predicate(v) & ((v == 0) | (mag >= tiny))
+  if name in _SQUARED:
+    ok = ok & (mag <= sqrt_big) & ((v == 0) | (mag >= sqrt_tiny))
+  return ok
+
+
+def _first(arr: np.ndarray, bad: np.ndarray) -> str:
+  """The first flagged value, printed exactly (``0.999999999``, not ``1``)."""
+  return repr(float(arr[bad].flat[0]))
+
+
+def _field_problem(name: str, value: Any, dtype: np.dtype) -> str | None:
+  """A one-line description of what is wrong with one field's (concrete) values, or None."""
+  try:
+    arr = np.asarray(value, dtype=np.float64)
+  except (TypeError, ValueError):
+    return f"{name} must be a number or an array of numbers, got {value!r}"
+  if arr.size == 0:
+    return f"{name} is empty"
+  if not np.all(np.isfinite(arr)):
+    return f"{name} must be finite, got {value!r}"
+  predicate, allowed = _RANGES[name]
+  bad = ~predicate(arr)
+  if np.any(bad):
+    return f"{name}={_first(arr, bad)} is out of range: allowed {allowed}"
+  tiny, big, sqrt_tiny, sqrt_big = _limits(dtype)
+  with np.errstate(over="ignore", under="ignore"):
+    cast = arr.astype(dtype)
+  kind = np.dtype(dtype).name
+  or_zero = " or 0" if bool(predicate(np.float64(0.0))) else ""
+  bad = ~np.isfinite(cast)
+  if np.any(bad):
+    return (f"{name}={_first(arr, bad)} overflows to inf in {kind} (the run's dtype): "
+            f"allowed {allowed} and {name} <= {big:g}")
+  bad = ~predicate(cast)
+  if np.any(bad):
+    return (f"{name}={_first(arr, bad)} rounds to {_first(cast, bad)} in {kind} (the run's dtype): "
+            f"allowed {allowed} after rounding to {kind}")
+  bad = (cast != 0) & (np.abs(cast) < tiny)
+  if np.any(bad):
+    return (f"{name}={_first(arr, bad)} is subnormal in {kind} (XLA flushes it to 0): "
+            f"allowed {allowed} and {name} >= {tiny:g}{or_zero}")
+  if name in _SQUARED:
+    square = _SQUARED[name]
+    bad = np.abs(cast) > sqrt_big
+    if np.any(bad):
+      return f"{name}={_first(arr, bad)}: {square} overflows {kind}: allowed {allowed} and {name} <= {sqrt_big:g}"
+    bad = (np.abs(cast) < sqrt_tiny) & (cast != 0)
+    if np.any(bad):
+      return (f"{name}={_first(arr, bad)}: {square} underflows {kind}: allowed {allowed} and "
+              f"{name} >= {sqrt_tiny:g}{or_zero}")
+  return None
+
+
+def validate_hparams(hparams: HParams, dtype=None) -> HParams:
+  """Raises ValueError naming the first invalid hyperparameter (module docstring).
+
+  Each value is checked in float64 and again after the cast to `dtype` (default:
+  `run_dtype()`, the dtype the run computes in). Tracers (values inside jit/vmap) are
+  skipped: validate before transforming, or use `hparams_violations` in the program.
   """
   if not isinstance(hparams, HParams):
     raise TypeError(f"hparams must be dpp_jax.HParams, got {type(hparams).__name__}")
+  dtype = run_dtype(dtype)
   for name, value in zip(HParams._fields, hparams):
     if _is_traced(value):
       continue
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.size == 0:
-      raise ValueError(f"{name} is empty")
-    if not np.all(np.isfinite(arr)):
-      raise ValueError(f"{name} must be finite, got {value!r}")
-    predicate, allowed = _RANGES[name]
-    bad = ~predicate(arr)
-    if np.any(bad):
-      first = arr[bad].flat[0]
-      raise ValueError(f"{name}={first:g} is out of range: allowed {allowed}")
+    problem = _field_problem(name, value, dtype)
+    if problem is not None:
+      raise ValueError(problem)
+  return hparams
+
+
+def hparams_violations(hparams: HParams, batch_ndim: int = 0) -> jax.Array:
+  """The checks of `validate_hparams` as a jittable int32 bitmask (tracers welcome).
+
+  Bit i is set when any element of field ``HParams._fields[i]`` is invalid (non-finite,
+  out of range, subnormal, or with an overflowing/underflowing square; module
+  docstring). Values are checked in their own float dtype (Python scalars in
+  `run_dtype()`), which inside a run is the dtype it computes in.
+
+  Args:
+    hparams: HParams of arrays or tracers.
+    batch_ndim: leading axes kept in the result (0: one mask for everything; 1 on a
+      sweep's [B]-leading hparams: a [B] mask, one per run). Under `jax.vmap` each run
+      gets its own mask with the default 0.
+
+  Returns:
+    int32 array of shape ``batch_shape``; 0 when every value is valid.
+  """
+  if not isinstance(hparams, HParams):
+    raise TypeError(f"hparams must be dpp_jax.HParams, got {type(hparams).__name__}")
+  mask = None
+  for bit, (name, value) in enumerate(zip(HParams._fields, hparams)):
+    v = jnp.asarray(value)
+    if not jnp.issubdtype(v.dtype, jnp.floating):
+      v = v.astype(jnp.result_type(float))
+    ok = _valid(name, v, jnp, v.dtype)
+    ok = ok.reshape(ok.shape[:batch_ndim] + (-1,)).all(axis=-1) if ok.ndim > batch_ndim else ok
+    term = jnp.where(ok, jnp.int32(0), jnp.int32(1 << bit))
+    mask = term if mask is None else mask | term
+  return mask
+
+
+def violation_fields(mask) -> list[str]:
+  """The field names whose bits are set anywhere in an `hparams_violations` mask."""
+  flat = np.asarray(jax.device_get(mask)).astype(np.int64).reshape(-1)
+  bits = int(np.bitwise_or.reduce(flat)) if flat.size else 0
+  return [name for i, name in enumerate(HParams._fields) if bits & (1 << i)]
+
+
+def raise_for_violations(metrics_or_mask, key: str = "invalid_hparams") -> None:
+  """Raises ValueError naming each field flagged by `hparams_violations` and its range.
+
+  Args:
+    metrics_or_mask: the mask (any shape: [], [B], [T], [B, T]; device or host), or a
+      metrics dict holding it under `key` (what a run's metrics carry once the training
+      loop returns ``metrics["invalid_hparams"] = hparams_violations(hparams)``).
+
+  Raises:
+    KeyError: a dict without `key` (the loop does not compute the check).
+    ValueError: some bit is set; the message names the fields, their allowed ranges and
+      (for a mask with a leading run axis) the runs.
+  """
+  mask = metrics_or_mask
+  if isinstance(metrics_or_mask, dict):
+    if key not in metrics_or_mask:
+      raise KeyError(f"metrics have no {key!r} entry: return hparams_violations(hparams) as that metric")
+    mask = metrics_or_mask[key]
+  host = np.asarray(jax.device_get(mask))
+  names = violation_fields(host)
+  if not names:
+    return
+  where = ""
+  if host.ndim >= 1 and host.shape[0] > 1:
+    per_run = host.reshape(host.shape[0], -1).any(axis=1)
+    where = f" in run(s) {np.flatnonzero(per_run).tolist()}"
+  dtype = run_dtype().name
+  ranges = "; ".join(f"{n}: allowed {_RANGES[n][1]}" for n in names)
+  raise ValueError(f"invalid hyperparameter(s) {', '.join(names)}{where} (found inside the compiled run, "
+                   f"checked in {dtype}: finite, in range, not subnormal): {ranges}")
+
+
+def check_hparams_shapes(hparams: HParams, spec, batch_shape=()) -> HParams:
+  """Raises ValueError naming a field whose shape does not fit the environment `spec`.
+
+  Per run, `state_bandwidth` is a scalar or [spec.obs_size], `action_bandwidth` a scalar
+  or [d_a] (the width of `spec.action_table`), and every other field a scalar; each leaf
+  has `batch_shape` (e.g. a sweep's ``(B,)``) as its leading axes. Works on arrays,
+  tracers and ShapeDtypeStructs (only shapes are read).
+  """
+  if not isinstance(hparams, HParams):
+    raise TypeError(f"hparams must be dpp_jax.HParams, got {type(hparams).__name__}")
+  batch = tuple(int(b) for b in batch_shape)
+  obs_size = int(spec.obs_size)
+  action_dim = int(np.shape(spec.action_table)[1])
+  vectors = {"state_bandwidth": (obs_size, "obs_size"), "action_bandwidth": (action_dim, "action dimensions")}
+  for name, value in zip(HParams._fields, hparams):
+    shape = tuple(getattr(value, "shape", None) if hasattr(value, "shape") else np.shape(value))
+    if shape[:len(batch)] != batch:
+      raise ValueError(f"{name} has shape {list(shape)}: its leading axes must be the batch shape {list(batch)}")
+    per_run = shape[len(batch):]
+    if name in vectors:
+      size, what = vectors[name]
+      if per_run not in ((), (size,)):
+        raise ValueError(f"{name} has shape {list(per_run)} per run: allowed a scalar or [{size}] "
+                         f"(one per {what} of {spec.name})")
+    elif per_run != ():
+      raise ValueError(f"{name} has shape {list(per_run)} per run: allowed a scalar (sweep values with a grid "
+                       f"or a batch, not a vector in one run)")
   return hparams
 
 

@@ -1,7 +1,9 @@
 """Hyperparameter grids × seeds as one vmapped call.
 
 A sweep is a flat batch of B = (number of grid points) × (number of seeds) runs; run r
-has seed `seeds[r % S]` and grid point `r // S`. Every `HParams` leaf gets a leading
+has seed `seeds[r % S]` and grid point `r // S`. Seeds are uint32 PRNG seeds (0 <= seed <
+2**32); grid values must be distinct in the run's dtype, and every value is validated
+after the cast to it (`dpp_jax.hparams`). Every `HParams` leaf gets a leading
 batch axis [B] and `jax.vmap(train)` runs them all in one program; `run_sweep(...,
 shard=True)` splits that batch over all devices (dpp_jax/sharding.py).
 """
@@ -15,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dpp_jax.hparams import HParams, validate_hparams
+from dpp_jax.hparams import HParams, check_hparams_shapes, run_dtype, validate_hparams
 
 
 class Sweep(NamedTuple):
@@ -41,16 +43,62 @@ class Sweep(NamedTuple):
     return len(self.seeds)
 
 
-def make_sweep(base: HParams, seeds: Iterable[int], grid: Mapping[str, Sequence[float]] | None = None) -> Sweep:
+SEED_LIMIT = 2**32  # jax.random.PRNGKey seeds are uint32 here
+
+
+def check_seeds(seeds: Iterable[int], name: str = "seeds") -> list[int]:
+  """The seeds as Python ints; ValueError unless each is an integer in [0, 2**32)."""
+  out = []
+  for s in seeds:
+    if isinstance(s, bool) or not isinstance(s, (int, np.integer)):
+      raise ValueError(f"{name}: {s!r} is not an integer: allowed integers 0 <= seed < 2**32")
+    if not 0 <= int(s) < SEED_LIMIT:
+      raise ValueError(f"{name}: seed {int(s)} is out of range: allowed 0 <= seed < 2**32 (uint32 PRNG seeds)")
+    out.append(int(s))
+  if not out:
+    raise ValueError(f"{name} must not be empty")
+  return out
+
+
+def _check_scalar_shapes(hparams: HParams, where: str) -> None:
+  """Without an env spec: bandwidths scalar or 1-D, every other field a scalar."""
+  for name, value in zip(HParams._fields, hparams):
+    ndim = np.ndim(value)
+    limit = 1 if name.endswith("bandwidth") else 0
+    if ndim > limit:
+      what = "a scalar or a 1-D vector" if limit else "a scalar (sweep it with a grid)"
+      raise ValueError(f"{name} in {where} has shape {list(np.shape(value))}: allowed {what}")
+
+
+def _check_distinct(name: str, values: np.ndarray, dtype) -> None:
+  """ValueError if two grid values of `name` are equal after the cast to `dtype`."""
+  cast = values.astype(dtype).reshape(len(values), -1)
+  seen = {}
+  for i, row in enumerate(cast):
+    k = row.tobytes()
+    if k in seen:
+      j = seen[k]
+      same = "" if np.array_equal(values[i], values[j]) else f" (equal after rounding to {np.dtype(dtype).name})"
+      raise ValueError(f"hyperparameter {name!r} lists {values[j].tolist()} and {values[i].tolist()}{same}: "
+                       "allowed distinct grid values")
+    seen[k] = i
+
+
+def make_sweep(base: HParams, seeds: Iterable[int], grid: Mapping[str, Sequence[float]] | None = None, *,
+               spec=None) -> Sweep:
   """The Cartesian product of `grid` values × seeds, on top of `base`.
 
   Args:
-    base: HParams for every field not in `grid` (scalars).
-    seeds: run seeds; each grid point runs with each seed.
-    grid: field name -> list of values, e.g. ``{"eta": [1e-3, 1e-2], "tol": [0.025]}``.
+    base: HParams for every field not in `grid` (scalars; bandwidths may be vectors).
+    seeds: run seeds, integers in [0, 2**32); each grid point runs with each seed.
+    grid: field name -> list of distinct values, e.g. ``{"eta": [1e-3, 1e-2], "tol": [0.025]}``.
+    spec: the environment's `EnvSpec`, if known: bandwidth lengths are checked against
+      it (`check_hparams_shapes`).
 
   Raises:
-    ValueError: unknown field, empty list, or any value out of range (before tracing).
+    ValueError: unknown field, empty list, duplicate values, a seed outside uint32, a
+      shape that does not fit, or any value out of range in float64 or in the run's
+      dtype (before tracing).
   """
   grid = dict(grid or {})
   for name, values in grid.items():
@@ -58,10 +106,11 @@ def make_sweep(base: HParams, seeds: Iterable[int], grid: Mapping[str, Sequence[
       raise ValueError(f"unknown hyperparameter {name!r}; known: {', '.join(HParams._fields)}")
     if len(values) == 0:
       raise ValueError(f"hyperparameter {name!r} has an empty list of values")
-  seeds = [int(s) for s in seeds]
-  if not seeds:
-    raise ValueError("seeds must not be empty")
+  seeds = check_seeds(seeds)
+  if not isinstance(base, HParams):
+    raise TypeError(f"base must be dpp_jax.HParams, got {type(base).__name__}")
   validate_hparams(base)
+  _check_scalar_shapes(base, "base")
   names = list(grid)
   points = list(itertools.product(*(grid[n] for n in names))) or [()]
   rows, run_seeds = [], []
@@ -72,13 +121,25 @@ def make_sweep(base: HParams, seeds: Iterable[int], grid: Mapping[str, Sequence[
   columns = {}
   for field in HParams._fields:
     if field in grid:
-      columns[field] = np.asarray([row[field] for row in rows], dtype=np.float64)
+      try:
+        columns[field] = np.asarray([row[field] for row in rows], dtype=np.float64)
+      except (TypeError, ValueError) as e:
+        raise ValueError(f"hyperparameter {field!r}: grid values must be numbers of one shape ({e})") from e
     else:
       value = np.asarray(getattr(base, field), dtype=np.float64)
       columns[field] = np.broadcast_to(value, (len(rows),) + value.shape)
   hp_np = HParams(**columns)
   validate_hparams(hp_np)
-  dtype = jnp.result_type(float)
+  dtype = run_dtype()
+  for name in names:
+    values = np.asarray(grid[name], np.float64)
+    if values.ndim > (1 if name.endswith("bandwidth") else 0) + 1:
+      raise ValueError(f"hyperparameter {name!r}: grid values have shape {list(values.shape[1:])}: allowed scalars"
+                       + (" or 1-D vectors" if name.endswith("bandwidth") else ""))
+    _check_distinct(name, values, dtype)
+  _check_scalar_shapes(HParams(*(v[0] for v in hp_np)), "the grid")
+  if spec is not None:
+    check_hparams_shapes(hp_np, spec, batch_shape=(len(rows),))
   hparams = HParams(*(jnp.asarray(v, dtype) for v in hp_np))
   keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(run_seeds, jnp.uint32))
   return Sweep(keys=keys, hparams=hparams, seeds=np.asarray(run_seeds), grid=rows, host_hparams=hp_np)
@@ -89,6 +150,8 @@ def run_sweep(train, sweep: Sweep, *, shard: bool = False, devices=None):
 
   With ``shard=True`` (or a list of `devices`), the batch axis is split over the devices
   (default: all of them) by `dpp_jax.sharding.run_sharded_sweep`; the results are the same.
+  The sweep was validated by `make_sweep` (values, seeds, and shapes when it had the
+  env's spec); `train` does not carry the spec, so shapes are not checked again here.
   """
   if shard or devices is not None:
     from dpp_jax.sharding import run_sharded_sweep  # sharding imports this module
