@@ -9,13 +9,19 @@ iterations (N = `TrainState.iteration`):
                    `TrainConfig`, the learner's config dataclass), the hyperparameters
                    and any caller extras (seeds, grid, ...): what must agree to resume
   DIR/N/manifest   JSON: format, step, batch size, the shape, dtype and CRC-32 of every
-                   array, wall-clock seconds per iteration, library versions
+                   array, wall-clock seconds per iteration, library versions, and the
+                   CRC-32 of the meta and of the manifest itself
+  DIR/.lock        held (fcntl.flock) by the one process writing the directory
 
 Resuming (`Checkpointer.restore`) compares the saved meta with the current one before it
 reads any array and names every field that differs; the arrays are restored against an
 abstract target (`abstract_state`: `jax.eval_shape` of `trainer.init`, vmapped for a
 sweep), and each one is checked against its CRC-32, so a damaged checkpoint fails loudly
-instead of resuming from garbage. The one static field that may change is
+instead of resuming from garbage. The meta and the manifest are covered too (CRC-32 of
+their canonical JSON), so a flipped bit in the newest step's meta is reported as damage
+and `fallback=True` goes on to the older steps, instead of reading as "a different
+configuration" (steps written before these checksums are read without them). The one
+static field that may change is
 `train_config.iterations`: it only sizes the sample buffer (T·I·J rows), whose rows past
 `size` are always zeros, so a run can be continued to more (or fewer, not below the
 step) iterations; the buffer is padded or cut to the new capacity.
@@ -30,6 +36,15 @@ leaves `max_to_keep + 1` steps (all good), and the next save removes the extra o
 that fails to read is moved to `DIR/.corrupt/` when `restore(..., fallback=True)` passes
 over it to an older one.
 
+One writer per directory: a writing `Checkpointer` takes an exclusive `fcntl.flock` on
+`DIR/.lock` before it touches anything (before removing temporaries or the trash) and
+holds it until `close()` (or until its process dies: the kernel drops the lock, so a
+killed run never leaves a stale lock behind). A second process opening the directory
+for writing gets `CheckpointLockedError` and has changed nothing, so it cannot delete
+the live run's unfinished save. Writers of one directory in the same process share the
+lock (saves are synchronous, so none is half-written when another opens). Readers
+(``read_only=True``) take no lock and never create, clean or delete anything.
+
 Non-finite guard: `save` refuses (`NonFiniteError`) a state whose learner weights hold a
 NaN or Inf; `train_with_checkpoints` by default stops at the first chunk whose metrics
 raise the `nan` flag, without saving it, so the last checkpoint is the last good one.
@@ -38,9 +53,11 @@ raise the `nan` flag, without saving it, so the last checkpoint is the last good
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import functools
 import json
 import os
+import socket
 import shutil
 import time
 import warnings
@@ -51,12 +68,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dpp_jax.hparams import HParams
+from dpp_jax.hparams import HParams, raise_for_violations
 from dpp_jax.train import Trainer, TrainState
 
 FORMAT = "dpp_jax.checkpoint/1"
 _TRASH = ".trash"
 _CORRUPT = ".corrupt"
+_LOCK = ".lock"
 _TMP_SUFFIX = ".orbax-checkpoint-tmp"  # orbax 0.12: DIR/<step>.orbax-checkpoint-tmp[-<time>]
 # The one meta field allowed to differ on resume (it only sizes the sample buffer).
 _ITERATIONS_FIELD = "train_config.iterations"
@@ -72,6 +90,10 @@ class CheckpointMismatchError(CheckpointError, ValueError):
 
 class CheckpointCorruptError(CheckpointError):
   """A checkpoint step is incomplete or damaged (unreadable, or an array fails its CRC)."""
+
+
+class CheckpointLockedError(CheckpointError, RuntimeError):
+  """Another process is writing the checkpoint directory (it holds DIR/.lock)."""
 
 
 class NonFiniteError(CheckpointError, FloatingPointError):
@@ -325,6 +347,61 @@ def _place(host: np.ndarray, restored, target, changed: bool):
   return jax.random.wrap_key_data(array, impl=jax.random.key_impl(restored)) if _is_key(restored) else array
 
 
+def _json_crc(obj) -> int:
+  """CRC-32 of `obj`'s canonical JSON (sorted keys): equal for equal parsed JSON."""
+  text = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=_json_default)
+  return zlib.crc32(text.encode()) & 0xFFFFFFFF
+
+
+# ----------------------------------------------------------------------------- lock
+
+# realpath of DIR/.lock -> [open lock file, number of Checkpointers using it, pid]
+_HELD: dict = {}
+
+
+def _acquire_lock(directory: str) -> str:
+  """Takes DIR/.lock for this process (shared by its Checkpointers); returns its key.
+
+  Raises:
+    CheckpointLockedError: another process holds it (nothing in DIR was changed).
+  """
+  path = os.path.join(directory, _LOCK)
+  key = os.path.realpath(path)
+  held = _HELD.get(key)
+  if held is not None and held[2] == os.getpid():
+    held[1] += 1
+    return key
+  f = open(path, "a+")  # noqa: SIM115 -- held open for the Checkpointer's life
+  try:
+    fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+  except OSError as e:
+    f.seek(0)
+    holder = f.read().strip() or "unknown"
+    f.close()
+    raise CheckpointLockedError(
+      f"checkpoint directory {directory} is in use by another writer (process {holder} holds {path}); "
+      "wait for that run to finish, use another directory, or open it with read_only=True to read") from e
+  f.seek(0)
+  f.truncate()
+  f.write(f"{os.getpid()}@{socket.gethostname()}\n")
+  f.flush()
+  _HELD[key] = [f, 1, os.getpid()]
+  return key
+
+
+def _release_lock(key: str | None) -> None:
+  held = _HELD.get(key) if key is not None else None
+  if held is None or held[2] != os.getpid():
+    return
+  held[1] -= 1
+  if held[1] <= 0:
+    del _HELD[key]
+    try:
+      fcntl.flock(held[0].fileno(), fcntl.LOCK_UN)
+    finally:
+      held[0].close()
+
+
 # ----------------------------------------------------------------------------- Checkpointer
 
 
@@ -342,8 +419,12 @@ class Checkpointer:
     directory: the checkpoint directory (created if missing, unless ``read_only``).
     max_to_keep: keep the newest k steps (None keeps all).
     read_only: only list and restore: nothing in the directory is created, cleaned or
-      deleted, so a reader (a plotting or rendering script) never removes the unfinished
-      step of a run that is still saving there; `save` raises.
+      deleted and no lock is taken, so a reader (a plotting or rendering script) never
+      removes the unfinished step of a run that is still saving there; `save` raises.
+
+  Raises:
+    CheckpointLockedError: (writers) another process holds ``DIR/.lock``; checked
+      before anything in the directory is touched.
   """
 
   def __init__(self, directory, max_to_keep: int | None = 3, *, read_only: bool = False):
@@ -352,6 +433,7 @@ class Checkpointer:
     if max_to_keep is not None and (isinstance(max_to_keep, bool) or not isinstance(max_to_keep, int) or max_to_keep < 1):
       raise ValueError(f"max_to_keep={max_to_keep!r} is out of range: allowed an integer >= 1 or None")
     self._ocp = ocp
+    self._lock_key = None
     self._directory = os.path.abspath(os.fspath(directory))
     self.max_to_keep = max_to_keep
     self.read_only = bool(read_only)
@@ -365,11 +447,19 @@ class Checkpointer:
       read_only=self.read_only,
     )
     if not self.read_only:
-      # Leftovers of a killed process, removed before orbax lists the steps (orbax's own
-      # `cleanup_tmp_directories` runs in a background thread; this is synchronous).
-      self._remove_temporaries()
-      self._empty_trash()
-    self._manager = ocp.CheckpointManager(self._directory, options=options)
+      os.makedirs(self._directory, exist_ok=True)
+      self._lock_key = _acquire_lock(self._directory)  # before anything is touched
+      try:
+        # Leftovers of a killed process, removed before orbax lists the steps (orbax's own
+        # `cleanup_tmp_directories` runs in a background thread; this is synchronous).
+        self._remove_temporaries()
+        self._empty_trash()
+        self._manager = ocp.CheckpointManager(self._directory, options=options)
+      except BaseException:
+        self._release()
+        raise
+    else:
+      self._manager = ocp.CheckpointManager(self._directory, options=options)
 
   @property
   def directory(self) -> str:
@@ -385,7 +475,21 @@ class Checkpointer:
     return steps[-1] if steps else None
 
   def close(self) -> None:
-    self._manager.close()
+    """Closes the manager and releases this Checkpointer's hold on ``DIR/.lock``."""
+    try:
+      self._manager.close()
+    finally:
+      self._release()
+
+  def _release(self) -> None:
+    key, self._lock_key = getattr(self, "_lock_key", None), None
+    _release_lock(key)
+
+  def __del__(self):
+    try:
+      self._release()
+    except Exception:  # noqa: BLE001 -- interpreter shutdown; the kernel drops the lock anyway
+      pass
 
   def __enter__(self):
     return self
@@ -452,6 +556,7 @@ class Checkpointer:
       if len(seconds) != step:
         raise ValueError(f"seconds has {len(seconds)} entries, expected {step}")
     host_state = jax.device_get(state)
+    meta_json = _jsonable(dict(meta))
     manifest = {
       "format": FORMAT,
       "step": step,
@@ -460,10 +565,13 @@ class Checkpointer:
       "seconds": seconds,
       "versions": _versions(),
       "time": time.time(),
+      "meta_crc32": _json_crc(meta_json),
     }
+    manifest = _jsonable(manifest)
+    manifest["manifest_crc32"] = _json_crc(manifest)
     items = dict(
       state=ocp.args.StandardSave(state),
-      meta=ocp.args.JsonSave(_jsonable(dict(meta))),
+      meta=ocp.args.JsonSave(meta_json),
       manifest=ocp.args.JsonSave(manifest),
     )
     if history:
@@ -488,10 +596,25 @@ class Checkpointer:
         raise CheckpointCorruptError(f"checkpoint {self._step_dir(step)}: {n} is not a JSON object")
     return values
 
+  def _check_integrity(self, step: int, meta: dict, manifest: dict) -> None:
+    """CheckpointCorruptError unless the manifest and the meta match their CRC-32s
+    (steps saved before the checksums existed have none and pass)."""
+    where = self._step_dir(step)
+    if "manifest_crc32" in manifest:
+      rest = {k: v for k, v in manifest.items() if k != "manifest_crc32"}
+      if _json_crc(rest) != manifest["manifest_crc32"]:
+        raise CheckpointCorruptError(f"checkpoint {where}: manifest does not match its CRC-32 (damaged)")
+    if manifest.get("format") != FORMAT or manifest.get("step") != step:
+      raise CheckpointCorruptError(f"checkpoint {where} is not a {FORMAT} checkpoint of step {step}")
+    if "meta_crc32" in manifest and _json_crc(meta) != manifest["meta_crc32"]:
+      raise CheckpointCorruptError(f"checkpoint {where}: meta does not match the CRC-32 in its manifest (damaged)")
+
   def read_meta(self, step: int | None = None) -> dict:
-    """The saved meta of `step` (default: the newest)."""
+    """The saved meta of `step` (default: the newest), checked against its manifest."""
     step = self._resolve(step)
-    return self._read_json(step, "meta")[0]
+    meta, manifest = self._read_json(step, "meta", "manifest")
+    self._check_integrity(step, meta, manifest)
+    return meta
 
   def _resolve(self, step):
     steps = self.all_steps()
@@ -519,8 +642,8 @@ class Checkpointer:
       FileNotFoundError: no checkpoint (or no such step) in the directory.
       CheckpointMismatchError: the saved meta or array shapes differ from the current
         ones (never falls back: an older step has the same configuration).
-      CheckpointCorruptError: the step is damaged (and `fallback` is off, or no step is
-        good).
+      CheckpointCorruptError: the step is damaged: an array, the manifest or the meta
+        fails its CRC-32 or cannot be read (and `fallback` is off, or no step is good).
     """
     first = self._resolve(step)
     candidates = [s for s in reversed(self.all_steps()) if s <= first] if fallback else [first]
@@ -529,8 +652,7 @@ class Checkpointer:
     for s in candidates:
       try:
         saved_meta, manifest = self._read_json(s, "meta", "manifest")
-        if manifest.get("format") != FORMAT or manifest.get("step") != s:
-          raise CheckpointCorruptError(f"checkpoint {self._step_dir(s)} is not a {FORMAT} checkpoint of step {s}")
+        self._check_integrity(s, saved_meta, manifest)  # damage falls back, unlike a mismatch
         diffs = meta_differences(saved_meta, current, step=s)
         if diffs:
           raise CheckpointMismatchError(
@@ -770,6 +892,10 @@ def train_with_checkpoints(
     donate: donate the state's buffers to each chunk (saves memory; earlier states
       handed to the callback become invalid).
 
+  Raises:
+    ValueError: metrics carry a nonzero ``invalid_hparams`` mask (`hparams_violations`
+      inside the run): raised after the first such chunk, before it is saved.
+
   Returns:
     RunResult(state, metrics [total] (or [B, total]), seconds [total], saved_step).
   """
@@ -805,6 +931,8 @@ def train_with_checkpoints(
     n = min(chunk, total - done)
     state, out = _compiled_chunk(trainer.run, n, batched, donate)(state, hparams)
     chunk_metrics = {k: np.asarray(v) for k, v in jax.device_get(out).items()}
+    if "invalid_hparams" in chunk_metrics:  # the loop's traced check (hparams_violations)
+      raise_for_violations(chunk_metrics)
     elapsed = offset + time.perf_counter() - clock
     history = _concat(history, chunk_metrics, axis)
     times += [elapsed] * n

@@ -103,7 +103,7 @@ def test_max_to_keep_and_no_leftovers(tmp_path):
   directory = tmp_path / "ckpt"
   ck.train_with_checkpoints(TRAINER, _init(), SWEEP.hparams, 10, 5, ck.Checkpointer(directory, max_to_keep=1), meta=META)
   assert ck.Checkpointer(directory).all_steps() == [10]
-  assert sorted(p for p in os.listdir(directory) if not p.startswith("_")) == ["10"]  # no .trash, no tmp
+  assert sorted(p for p in os.listdir(directory) if not p.startswith("_") and p != ".lock") == ["10"]  # no .trash, no tmp
 
 
 def test_a_different_static_config_or_algorithm_is_refused_naming_the_field(saved, tmp_path):
@@ -366,7 +366,7 @@ def test_sigkill_at_random_moments_leaves_a_checkpoint_that_restores(tmp_path):
     proc.stdout.close()
     last_saved = int((saved_lines or [first])[-1].split()[1])
     reported.append(last_saved)
-    leftovers.append(sorted(p for p in os.listdir(directory) if not p.isdigit() and not p.startswith("_")))
+    leftovers.append(sorted(p for p in os.listdir(directory) if not p.isdigit() and not p.startswith("_") and p != ".lock"))
     on_disk.append(sorted(int(p) for p in os.listdir(directory) if p.isdigit()))
   # The deterministic kills did leave a half-finished save, a half-emptied trash and one
   # step too many (committed, the oldest not yet deleted) behind.
@@ -375,13 +375,15 @@ def test_sigkill_at_random_moments_leaves_a_checkpoint_that_restores(tmp_path):
   assert len(on_disk[2]) == 3 and on_disk[2][-1] == reported[2] + 1, (on_disk, reported)
 
   c = ck.Checkpointer(directory, max_to_keep=2)
-  assert sorted(p for p in os.listdir(directory) if not p.isdigit() and not p.startswith("_")) == []  # cleaned
+  assert sorted(p for p in os.listdir(directory)
+                if not p.isdigit() and not p.startswith("_") and p != ".lock") == []  # cleaned
   steps = c.all_steps()
   # The newest steps, consecutive: max_to_keep of them, or one more when the kill fell between
   # a step's commit and the deletion of the oldest (the next save deletes it).
   assert steps == list(range(steps[0], steps[-1] + 1)), steps
   assert last_saved <= steps[-1] <= last_saved + 1, (steps, last_saved)
   assert len(steps) == 2 or (len(steps) == 3 and steps[-1] == last_saved + 1), (steps, last_saved)
+  c.close()  # release DIR/.lock: the verifying process opens the directory as a writer
   verify = subprocess.run([sys.executable, str(script), str(directory), "verify"], capture_output=True, text=True,
                           env=env, timeout=300)
   assert verify.returncode == 0, verify.stderr[-3000:]
@@ -412,3 +414,136 @@ def test_read_only_reader_never_touches_a_run_in_progress(saved, tmp_path):
   assert sorted(os.listdir(directory)) == before and (unfinished / "partial").exists()
   with pytest.raises(FileNotFoundError, match="no checkpoint directory"):
     ck.Checkpointer(tmp_path / "missing", read_only=True)
+
+
+def _flip_digit(path: pathlib.Path, after: bytes) -> None:
+  """Flips the lowest bit of the last digit of the first number after `after` (the JSON
+  stays valid: 16 -> 17)."""
+  data = bytearray(path.read_bytes())
+  i = data.index(after) + len(after)
+  while not chr(data[i]).isdigit():
+    i += 1
+  while chr(data[i + 1]).isdigit():
+    i += 1
+  data[i] ^= 0x01
+  path.write_bytes(bytes(data))
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # as above
+def test_flipped_bit_in_the_newest_meta_is_damage_and_falls_back(saved, tmp_path):
+  """One bit of step 10's meta (capacity 16 -> 17) reads as damage, not as "a different
+  configuration": fallback restores step 5, as it does for damaged arrays."""
+  directory, _, seen = saved
+  directory = _copy(directory, tmp_path)
+  _flip_digit(directory / "10" / "meta" / "metadata", b'"capacity"')
+  c = ck.Checkpointer(directory)
+  with pytest.raises(ck.CheckpointCorruptError, match=r"10: meta does not match the CRC-32 in its manifest") as err:
+    c.restore(_target(), META)
+  assert not isinstance(err.value, ck.CheckpointMismatchError)
+  with pytest.warns(RuntimeWarning, match="skipping damaged checkpoint step 10"):
+    restored = c.restore(_target(), META, fallback=True)
+  assert restored.step == 5 and [s for s, _ in restored.skipped] == [10]
+  _assert_trees_equal(seen[0].state, restored.state)
+  assert c.all_steps() == [5] and len(os.listdir(directory / ".corrupt")) == 1
+  # The manifest covers itself: one bit of its save time is damage too.
+  _flip_digit(directory / "5" / "manifest" / "metadata", b'"time"')
+  with pytest.raises(ck.CheckpointCorruptError, match=r"5: manifest does not match its CRC-32"):
+    c.read_meta(5)
+  c.close()
+
+
+LIVE = textwrap.dedent("""
+  import os, sys, time
+  sys.path.insert(0, {tests!r})
+  import jax
+  from dpp_jax import checkpoint as ck
+  from dpp_jax.hparams import HParams
+  from dpp_jax.learners import kdpp
+  from dpp_jax.sweep import make_sweep
+  from dpp_jax.train import TrainConfig, make_trainer
+  from toy_env import LineWorld
+  from orbax.checkpoint._src.path import async_path
+
+  directory, go = sys.argv[1], sys.argv[2]
+  env = LineWorld()
+  learner = kdpp(env.spec, capacity=16)
+  cfg = TrainConfig(iterations=4, rollouts=2, steps=5)
+  trainer = make_trainer(env, learner, cfg)
+  sweep = make_sweep(HParams(eta=1.0, eta_explore=1.0, gamma=0.9, sigma=0.1, tol=0.05), seeds=[0, 1])
+  meta = ck.run_meta(env, learner, cfg, sweep.host_hparams)
+  rename = async_path.rename
+  async def paused_rename(src, dst, *a, **k):  # step 3 is fully written but not renamed yet
+    if ".orbax-checkpoint-tmp" in str(src) and os.path.basename(str(dst)) == "3":
+      print("paused", flush=True)
+      while not os.path.exists(go):
+        time.sleep(0.05)
+    return await rename(src, dst, *a, **k)
+  async_path.rename = paused_rename
+  c = ck.Checkpointer(directory, max_to_keep=5)
+  state = jax.jit(jax.vmap(trainer.init))(sweep.keys, sweep.hparams)
+  ck.train_with_checkpoints(trainer, state, sweep.hparams, 4, 1, c, meta=meta,
+                            callback=lambda info: print("saved", info.iteration, flush=True))
+  c.close()
+  print("done", flush=True)
+""")
+
+SECOND = textwrap.dedent("""
+  import sys
+  from dpp_jax import checkpoint as ck
+  try:
+    ck.Checkpointer(sys.argv[1])
+  except ck.CheckpointLockedError as e:
+    print(e)
+    sys.exit(7)
+  print("opened")
+""")
+
+
+def test_a_second_writer_process_is_refused_and_the_live_run_survives(tmp_path):
+  """Two processes, one directory: while the live run is in the middle of a save (its step
+  3 written into a temporary directory, not yet renamed), a second writer is refused with
+  a clear error before it touches anything; the live run then finishes and every step restores."""
+  live_py, second_py = tmp_path / "live.py", tmp_path / "second.py"
+  live_py.write_text(LIVE.format(tests=TESTS))
+  second_py.write_text(SECOND)
+  directory, go = tmp_path / "ckpt", tmp_path / "go"
+  proc = subprocess.Popen([sys.executable, str(live_py), str(directory), str(go)], stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True)
+  try:
+    lines = []
+    while not lines or lines[-1] != "paused":
+      line = proc.stdout.readline()
+      assert line, proc.stderr.read()[-3000:]
+      lines.append(line.strip())
+    assert lines == ["saved 1", "saved 2", "paused"]
+    unfinished = [p for p in os.listdir(directory) if p.startswith("3.orbax-checkpoint-tmp")]
+    assert len(unfinished) == 1
+    second = subprocess.run([sys.executable, str(second_py), str(directory)], capture_output=True, text=True, timeout=120)
+    assert second.returncode == 7, second.stdout + second.stderr[-2000:]
+    assert "is in use by another writer" in second.stdout and str(directory) in second.stdout
+    with pytest.raises(ck.CheckpointLockedError, match="in use by another writer"):  # this process too
+      ck.Checkpointer(directory)
+    reader = ck.Checkpointer(directory, read_only=True)  # readers are let in and change nothing
+    assert reader.all_steps() == [1, 2]
+    reader.close()
+    assert os.listdir(directory).count(unfinished[0]) == 1  # the live run's save is untouched
+    go.touch()
+    out, err = proc.communicate(timeout=120)
+  finally:
+    if proc.poll() is None:
+      proc.kill()
+      proc.communicate()
+  assert proc.returncode == 0, err[-3000:]
+  assert out.split() == ["saved", "3", "saved", "4", "done"]
+  c = ck.Checkpointer(directory)  # the lock went with the live process
+  assert c.all_steps() == [1, 2, 3, 4]
+  env = LineWorld()
+  learner = kdpp(env.spec, capacity=16)
+  cfg = TrainConfig(iterations=4, rollouts=2, steps=5)
+  trainer = make_trainer(env, learner, cfg)
+  sweep = make_sweep(HParams(eta=1.0, eta_explore=1.0, gamma=0.9, sigma=0.1, tol=0.05), seeds=[0, 1])
+  meta = ck.run_meta(env, learner, cfg, sweep.host_hparams)
+  for step in (3, 4):
+    restored = c.restore(ck.abstract_state(trainer, sweep.keys, sweep.hparams, batched=True), meta, step=step)
+    assert restored.step == step and restored.skipped == ()
+  c.close()
