@@ -38,8 +38,9 @@ over it to an older one.
 
 One writer per directory: a writing `Checkpointer` takes an exclusive `fcntl.flock` on
 `DIR/.lock` before it touches anything (before removing temporaries or the trash) and
-holds it until `close()` (or until its process dies: the kernel drops the lock, so a
-killed run never leaves a stale lock behind). A second process opening the directory
+holds it until `close()`, which removes the file (or until its process dies: the kernel
+drops the lock, and the next writer locks the file left behind, so a killed run never
+leaves a stale lock). A second process opening the directory
 for writing gets `CheckpointLockedError` and has changed nothing, so it cannot delete
 the live run's unfinished save. Writers of one directory in the same process share the
 lock (saves are synchronous, so none is half-written when another opens). Readers
@@ -362,6 +363,10 @@ _HELD: dict = {}
 def _acquire_lock(directory: str) -> str:
   """Takes DIR/.lock for this process (shared by its Checkpointers); returns its key.
 
+  The file is removed again by the last release, so the lock is taken on an inode that
+  must still be the one at DIR/.lock once locked (else another writer removed it
+  meanwhile, and the attempt is repeated on the new file).
+
   Raises:
     CheckpointLockedError: another process holds it (nothing in DIR was changed).
   """
@@ -371,16 +376,26 @@ def _acquire_lock(directory: str) -> str:
   if held is not None and held[2] == os.getpid():
     held[1] += 1
     return key
-  f = open(path, "a+")  # noqa: SIM115 -- held open for the Checkpointer's life
-  try:
-    fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-  except OSError as e:
-    f.seek(0)
-    holder = f.read().strip() or "unknown"
-    f.close()
-    raise CheckpointLockedError(
-      f"checkpoint directory {directory} is in use by another writer (process {holder} holds {path}); "
-      "wait for that run to finish, use another directory, or open it with read_only=True to read") from e
+  for _ in range(100):
+    f = open(path, "a+")  # noqa: SIM115 -- held open for the Checkpointer's life
+    try:
+      fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as e:
+      f.seek(0)
+      holder = f.read().strip() or "unknown"
+      f.close()
+      raise CheckpointLockedError(
+        f"checkpoint directory {directory} is in use by another writer (process {holder} holds {path}); "
+        "wait for that run to finish, use another directory, or open it with read_only=True to read") from e
+    try:
+      same = os.stat(path).st_ino == os.fstat(f.fileno()).st_ino
+    except FileNotFoundError:
+      same = False
+    if same:
+      break
+    f.close()  # locked a file its holder had just removed: lock the new one
+  else:
+    raise CheckpointLockedError(f"could not lock {path}: it keeps being replaced")
   f.seek(0)
   f.truncate()
   f.write(f"{os.getpid()}@{socket.gethostname()}\n")
@@ -390,6 +405,7 @@ def _acquire_lock(directory: str) -> str:
 
 
 def _release_lock(key: str | None) -> None:
+  """Drops one hold; the last one removes DIR/.lock, then unlocks it."""
   held = _HELD.get(key) if key is not None else None
   if held is None or held[2] != os.getpid():
     return
@@ -397,6 +413,10 @@ def _release_lock(key: str | None) -> None:
   if held[1] <= 0:
     del _HELD[key]
     try:
+      try:
+        os.remove(key)
+      except OSError:
+        pass
       fcntl.flock(held[0].fileno(), fcntl.LOCK_UN)
     finally:
       held[0].close()

@@ -10,6 +10,13 @@ the newest good checkpoint, see docs/checkpoints.md). Writes ``OUT/metrics.csv``
 per run × iteration), ``OUT/learning_curve.png``, and ``OUT/summary.json``. Exits with
 status 3 (and says so) if any run produced NaN/Inf, 2 on bad input or a checkpoint that
 does not match the settings.
+
+Everything that can be checked is checked before anything compiles (exit 2, one line
+``dpp-train: error: ...``): hyperparameters in the run's dtype (float32 unless x64),
+their shapes against the environment, seeds (uint32), empty or duplicate list items,
+flags that do not apply to the chosen environment, the estimated memory against what is
+available, that ``--out`` and ``--checkpoint-dir`` are writable directories, and that
+``--out`` holds no earlier run's metrics.csv (``--overwrite`` replaces it).
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ import dataclasses
 import importlib
 import os
 import sys
+import tempfile
 import warnings
 
 from dpp_jax._xla_flags import apply_cpu_xla_flags
@@ -30,11 +38,12 @@ import numpy as np  # noqa: E402
 
 from dpp_jax import checkpoint as ckpt  # noqa: E402
 from dpp_jax import learners as learner_registry  # noqa: E402
-from dpp_jax.hparams import HParams  # noqa: E402
+from dpp_jax.hparams import HParams, check_hparams_shapes  # noqa: E402
 from dpp_jax.presets import get_preset  # noqa: E402
 from dpp_jax.progress import LinePrinter, ProgressBar, wants_bar  # noqa: E402
+from dpp_jax.resources import check_run_fits  # noqa: E402
 from dpp_jax.results import metrics_rows, plot_learning_curves, write_csv, write_json  # noqa: E402
-from dpp_jax.sweep import make_sweep  # noqa: E402
+from dpp_jax.sweep import SEED_LIMIT, make_sweep  # noqa: E402
 from dpp_jax.train import make_trainer  # noqa: E402
 
 HPARAM_FLAGS = {
@@ -50,14 +59,74 @@ HPARAM_FLAGS = {
 }
 
 
+# Flags that configure one environment only (build_env passes them to no other).
+ENV_FLAGS = {"dof": "reacher", "angles": "reacher", "kinematics": "reacher", "actions": "reacher", "torques": "pendulum"}
+
+
 def _float_list(text: str) -> list[float]:
+  """Comma-separated numbers; an empty item (``0.1,,0.2``, a trailing comma) is an error."""
+  items = text.split(",")
+  if any(not v.strip() for v in items):
+    raise argparse.ArgumentTypeError(f"empty item in the comma-separated list {text!r}")
   try:
-    values = [float(v) for v in text.split(",") if v.strip()]
+    return [float(v) for v in items]
   except ValueError as e:
     raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from e
-  if not values:
-    raise argparse.ArgumentTypeError("empty list")
-  return values
+
+
+def _given_flags(argv) -> set:
+  """The dests of the options given on the command line (not left at their defaults)."""
+  parser = build_parser()
+  for action in parser._actions:
+    action.default = argparse.SUPPRESS
+  return set(vars(parser.parse_args(argv)))
+
+
+def _check_env_flags(env: str, given: set) -> None:
+  """ValueError for a flag of another environment (it would be ignored silently)."""
+  for flag, owner in ENV_FLAGS.items():
+    if flag in given and env != owner:
+      raise ValueError(f"--{flag} applies to --env {owner}, not to --env {env}")
+
+
+def _check_seeds(offset: int, count: int) -> None:
+  """ValueError unless the seeds offset .. offset + count - 1 are uint32."""
+  if count < 1:
+    raise ValueError(f"seeds={count} is out of range: allowed >= 1")
+  if not 0 <= offset or offset + count > SEED_LIMIT:
+    raise ValueError(f"seed-offset={offset} with seeds={count} is out of range: allowed 0 <= seed-offset and "
+                     f"seed-offset + seeds <= 2**32 (uint32 PRNG seeds)")
+
+
+def _probe_directory(flag: str, path: str) -> None:
+  """Creates `path` if needed and writes and deletes a file in it; ValueError if it cannot."""
+  if os.path.exists(path) and not os.path.isdir(path):
+    raise ValueError(f"--{flag} {path} is a file, not a directory")
+  try:
+    os.makedirs(path, exist_ok=True)
+    fd, probe = tempfile.mkstemp(prefix=".dpp-train-probe-", dir=path)
+    os.close(fd)
+    os.remove(probe)
+  except OSError as e:
+    raise ValueError(f"--{flag} {path} is not a writable directory: {e.strerror or e}") from e
+
+
+def _check_outputs(args) -> None:
+  """--out and --checkpoint-dir are writable directories; --out holds no earlier metrics.csv."""
+  _probe_directory("out", args.out)
+  if os.path.exists(os.path.join(args.out, "metrics.csv")) and not args.overwrite:
+    raise ValueError(f"--out {args.out} already holds a run's metrics.csv: pass --overwrite to replace it, "
+                     "or choose another --out")
+  if args.checkpoint_dir:
+    if args.resume and not os.path.isdir(args.checkpoint_dir):
+      raise ValueError(f"--resume: no checkpoint in {os.path.abspath(args.checkpoint_dir)} (no such directory)")
+    _probe_directory("checkpoint-dir", args.checkpoint_dir)
+
+
+def _learner_capacity(learner):
+  """C of the learner's C × C Gram matrix (dictionary, active set, dual solver), or None."""
+  capacity = getattr(learner.config, "capacity", None)
+  return capacity if isinstance(capacity, int) and not isinstance(capacity, bool) else None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -95,6 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--nearest", type=int, default=10, help="ludpp/lulspi: P_NNS nearest RBFs per new sample (eq. 4.5)")
   p.add_argument("--active-capacity", type=int, default=4096, help="ludpp/lulspi: active-set capacity")
   p.add_argument("--out", default="runs/latest", help="output directory (default: runs/latest)")
+  p.add_argument("--overwrite", action="store_true", help="replace the metrics.csv of an earlier run in --out")
   p.add_argument("--quiet", action="store_true", help="print only the summary")
   p.add_argument("--no-progress", action="store_true",
                  help="print one line per iteration instead of the progress bar (also the default off a terminal)")
@@ -149,6 +219,7 @@ def learner_options(args, env, preset, train_cfg) -> dict:
 def main(argv=None) -> int:
   args = build_parser().parse_args(argv)
   try:
+    _check_env_flags(args.env, _given_flags(argv))
     preset = get_preset(args.preset, args.dof)
     train_cfg = dataclasses.replace(
       preset.train,
@@ -164,15 +235,18 @@ def main(argv=None) -> int:
         base = base._replace(**{field: values[0]})
       else:
         grid[field] = values
-    if args.seeds < 1:
-      raise ValueError(f"seeds={args.seeds} is out of range: allowed >= 1")
+    _check_seeds(args.seed_offset, args.seeds)
     sweep = make_sweep(base, range(args.seed_offset, args.seed_offset + args.seeds), grid)
     env = build_env(args)
+    check_hparams_shapes(sweep.hparams, env.spec, batch_shape=(sweep.size,))
     if args.env != "reacher" and args.steps is None:  # the preset's J is the reacher's
       train_cfg = dataclasses.replace(train_cfg, steps=env.spec.horizon)
     if args.algo not in learner_registry.LEARNERS:
       raise ValueError(f"unknown algo {args.algo!r}; available: {', '.join(learner_registry.LEARNERS)}")
     learner = learner_registry.make_learner(args.algo, env.spec, **learner_options(args, env, preset, train_cfg))
+    check_run_fits(train_cfg.iterations, train_cfg.rollouts, train_cfg.steps, env.spec.obs_size,
+                   capacity=_learner_capacity(learner), runs=sweep.size)
+    _check_outputs(args)
   except (ValueError, TypeError) as e:
     print(f"dpp-train: error: {e}", file=sys.stderr)
     return 2
@@ -245,12 +319,17 @@ def main(argv=None) -> int:
   if "dictionary_size" in metrics:
     summary["final_dictionary_size_mean"] = float(np.asarray(metrics["dictionary_size"])[:, -1].mean())
     summary["dictionary_full_runs"] = int(np.asarray(metrics["dictionary_full"], bool).any(axis=1).sum())
+  if "active_full" in metrics:  # LUDPP / LU-LSPI: the active set's capacity
+    summary["active_set_full_runs"] = int(np.asarray(metrics["active_full"], bool).any(axis=1).sum())
   write_json(os.path.join(args.out, "summary.json"), summary)
   print(f"dpp-train: success ever {ever.mean():.0%}, at the final iteration {success[:, -1].mean():.0%}; "
         f"wrote {args.out}/metrics.csv and {args.out}/learning_curve.png ({seconds[-1]:.1f}s)")
   if summary.get("dictionary_full_runs"):
     print(f"dpp-train: warning: the dictionary filled up (capacity {learner.config.capacity}) in "
           f"{summary['dictionary_full_runs']} run(s); later candidates were not added", file=sys.stderr)
+  if summary.get("active_set_full_runs"):
+    print(f"dpp-train: warning: the active set filled up (--active-capacity {learner.config.capacity}) in "
+          f"{summary['active_set_full_runs']} run(s); later RBFs were not activated", file=sys.stderr)
   if stopped is not None:
     print(f"dpp-train: error: {stopped}", file=sys.stderr)
   if nan_runs.any():
