@@ -63,6 +63,8 @@ for s in "$@"; do
     cap) stage cap 170 python3 scripts/cap_study.py --no-policies --out /tmp/res/cap ;;
     cap_tuned) stage cap_tuned 170 python3 scripts/cap_study.py --no-policies --preset default --eta 10 \
                  --eta-explore 10 --state-bandwidth 2 --reps "${CAP_REPS:-5}" --out /tmp/res/cap_tuned ;;
+    deep) stage deep 400 python3 scripts/deep_dpp_study.py compare --dofs "${DEEP_DOFS:-5,10,20,40}" \
+            --seeds "${DEEP_SEEDS:-10-29}" --out /tmp/res/deep ;;  # docs/deep_dpp.md; needs optax (a wheel in .whl)
     render) MUJOCO_GL=egl stage render 40 python3 scripts/render_hand.py --gl egl --task finger \
               --checkpoint /tmp/ckpt/finger --out /tmp/res/render ;;
     *) echo "unknown stage $s" | tee -a "$OUT/stages.txt" ;;

@@ -85,10 +85,15 @@ def test_notebook_executes(path, kernel_manager):
     client.execute()
   except nbclient.exceptions.CellExecutionError as err:
     pytest.fail(f"{path.name}: a cell failed:\n{err}")
+  finally:  # the client does not own the kernel manager, so it leaves the kernel running
+    if kernel_manager.has_kernel:
+      kernel_manager.shutdown_kernel(now=True)
 
   probe = json.loads("".join(o.get("text", "") for o in nb.cells[-1].outputs if o.output_type == "stream"))
   assert os.path.samefile(probe["executable"], sys.executable), probe
   assert os.path.samefile(probe["cwd"], NOTEBOOK_DIR), probe
   outputs = "".join(o.get("text", "") for o in nb.cells[-2].outputs if o.output_type == "stream")
   if path.name == "quickstart.ipynb":
+    assert "all checks passed" in outputs
+  if path.name == "deep_dpp.ipynb":
     assert "all checks passed" in outputs

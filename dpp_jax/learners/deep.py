@@ -153,7 +153,7 @@ class DeepConfig:
 
   hidden: tuple[int, ...] = (64, 64)
   target: Target = "dpp"
-  steps: int = 200
+  steps: int = 1000
   batch_size: int = 256
   target_norm: Literal["iteration", "none"] = "iteration"
   loss: Literal["mse", "huber"] = "mse"
@@ -473,33 +473,43 @@ def _build(spec, target, name, *, hidden, optimizer, network, optimizer_name, **
   return deep_learner(spec, config, optimizer=optimizer, network=network, name=name)
 
 
-def deep_dpp(spec: EnvSpec, *, hidden=(64, 64), optimizer=None, network: Network | None = None,
+def deep_dpp(spec: EnvSpec, *, hidden=(64, 64), optimizer=None, steps: int = 1000, batch_size: int = 256,
+             target_norm: str = "iteration", loss: str = "mse", network: Network | None = None,
              optimizer_name: str | None = None, **options) -> Learner:
   """Deep DPP: Ψ an MLP regressed on OΨ_k (eq. 3.17) over the reused samples.
+
+  The defaults are the ones chosen on the 5-DOF reacher's tuning seeds (docs/deep_dpp.md):
+  1000 Adam steps of 256 rows per iteration on normalised targets, squared error.
 
   Args:
     spec: the environment's static spec.
     hidden: hidden layer widths.
     optimizer: update direction (default `optax.scale_by_adam()`; see `deep_learner`).
+    steps: optimiser steps per iteration (`DeepConfig.steps`).
+    batch_size: rows per minibatch (`DeepConfig.batch_size`).
+    target_norm: ``"iteration"`` or ``"none"`` (`DeepConfig.target_norm`).
+    loss: ``"mse"`` or ``"huber"`` (`DeepConfig.loss`).
     network: a custom `Network` instead of the MLP.
     optimizer_name: the label saved in checkpoints (default "adam" / "custom").
-    **options: the other `DeepConfig` fields (steps, batch_size, target_norm, loss,
-      huber_delta, target_clip).
+    **options: the other `DeepConfig` fields (huber_delta, target_clip).
 
   Returns:
     A `Learner` named ``"deep_dpp"`` whose state is a `DeepState`. It reads η, γ and
     learning_rate from the hyperparameters.
   """
   return _build(spec, "dpp", "deep_dpp", hidden=hidden, optimizer=optimizer, network=network,
-                optimizer_name=optimizer_name, **options)
+                optimizer_name=optimizer_name, steps=steps, batch_size=batch_size, target_norm=target_norm,
+                loss=loss, **options)
 
 
-def deep_fqi(spec: EnvSpec, *, hidden=(64, 64), optimizer=None, network: Network | None = None,
+def deep_fqi(spec: EnvSpec, *, hidden=(64, 64), optimizer=None, steps: int = 1000, batch_size: int = 256,
+             target_norm: str = "iteration", loss: str = "mse", network: Network | None = None,
              optimizer_name: str | None = None, **options) -> Learner:
   """Deep fitted Q-iteration: the greedy target r + γ max_a Q_k(s', a), no KL term.
 
-  The same arguments as `deep_dpp`. It reads γ and learning_rate from the
+  The same arguments and defaults as `deep_dpp`. It reads γ and learning_rate from the
   hyperparameters (η is unused: the target and the Bellman error use max_a Q).
   """
   return _build(spec, "greedy", "deep_fqi", hidden=hidden, optimizer=optimizer, network=network,
-                optimizer_name=optimizer_name, **options)
+                optimizer_name=optimizer_name, steps=steps, batch_size=batch_size, target_norm=target_norm,
+                loss=loss, **options)

@@ -1,0 +1,208 @@
+"""Deep DPP vs KDPP vs deep FQI on the n-DOF reacher (analytic kinematics, absolute angles).
+
+Two steps, on different seeds so that the reported numbers are not the ones the settings
+were chosen on:
+
+  # 1. choose the deep learners' settings on seeds 0-3 (n = 5): variants x learning rates
+  python scripts/deep_dpp_study.py tune --out docs/results/deep/tune
+  python scripts/deep_dpp_study.py tune --algos deep_fqi --variants norm+mse,norm+mse+1000steps \
+      --out docs/results/deep/tune_fqi
+  # 2. report on seeds 10-14 at the same T, I, J for all three learners, with the settings
+  #    that were best on seeds 0-3 (success ever, then success at the last iteration)
+  python scripts/deep_dpp_study.py compare --dofs 5,10 --learning-rate deep_dpp=3e-3,deep_fqi=1e-3 --out docs/results/deep/compare
+
+Every cell is one vmapped call over seeds (and learning rates); the wall time per
+iteration is the compiled call's time (compilation apart) divided by T, for the whole
+batch of seeds. KDPP uses the library's `default` preset (docs/results.md); the deep
+learners use the preset's η, η_explore and γ and their own `DeepConfig`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import time
+
+from dpp_jax._xla_flags import apply_cpu_xla_flags
+
+apply_cpu_xla_flags()
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+import envs_mjx  # noqa: E402
+from dpp_jax.learners import deep_dpp, deep_fqi, kdpp  # noqa: E402
+from dpp_jax.presets import get_preset  # noqa: E402
+from dpp_jax.results import device_name, plot_learning_curves, summarise_runs, write_json  # noqa: E402
+from dpp_jax.sweep import make_sweep  # noqa: E402
+from dpp_jax.train import make_train  # noqa: E402
+
+# Tuning variants: name -> DeepConfig overrides (docs/deep_dpp.md discusses them).
+VARIANTS = {
+  "norm+mse": dict(steps=200),  # per-iteration target normalisation, squared error
+  "raw+mse": dict(target_norm="none", steps=200),  # the raw targets
+  "norm+huber": dict(loss="huber", steps=200),
+  "norm+mse+1000steps": dict(steps=1000),  # the library's defaults
+}
+DIAGNOSTICS = ("target_std", "action_gap", "action_gap_max", "fit_rmse", "bellman_error")
+
+
+def _ints(text):
+  if "-" in text and "," not in text:
+    lo, hi = map(int, text.split("-"))
+    return list(range(lo, hi + 1))
+  return [int(v) for v in text.split(",") if v]
+
+
+def _floats(text):
+  return [float(v) for v in text.split(",") if v]
+
+
+def run_cell(env, learner, train_cfg, base, seeds, grid=None):
+  """One compiled, vmapped call over seeds (x grid). Returns (metrics [B, T], sweep, seconds)."""
+  sweep = make_sweep(base, seeds, grid)
+  fn = jax.jit(jax.vmap(make_train(env, learner, train_cfg)))
+  start = time.perf_counter()
+  compiled = fn.lower(sweep.keys, sweep.hparams).compile()
+  compile_s = time.perf_counter() - start
+  start = time.perf_counter()
+  _, metrics = compiled(sweep.keys, sweep.hparams)
+  metrics = jax.device_get(metrics)
+  return metrics, sweep, dict(compile_s=compile_s, run_s=time.perf_counter() - start)
+
+
+def _diagnostics(metrics):
+  """Medians over runs of the diagnostic metrics at a few iterations (first, middle, last)."""
+  out = {}
+  for name in DIAGNOSTICS:
+    if name in metrics:
+      values = np.asarray(metrics[name], np.float64)
+      T = values.shape[1]
+      out[name] = {str(t): float(np.median(values[:, t])) for t in sorted({0, T // 2, T - 1})}
+  return out
+
+
+def _row(label, metrics, sweep_rows, seconds, iterations, **extra):
+  summary = summarise_runs(metrics)
+  return dict(label=label, **extra, **summary, compile_s=seconds["compile_s"], run_s=seconds["run_s"],
+              s_per_iteration=seconds["run_s"] / iterations, diagnostics=_diagnostics(metrics))
+
+
+def _print_header():
+  print(f"{'cell':<34} {'runs':>4} {'ever':>5} {'final':>5} {'best r':>8} {'final r':>8} {'tgt std':>9} {'fit rmse':>9} "
+        f"{'s/it':>6} {'compile':>7}")
+
+
+def _print_row(row):
+  d = row["diagnostics"]
+  last = lambda name: list(d[name].values())[-1] if name in d else float("nan")  # noqa: E731
+  best = row["best_test_reward_median"]
+  print(f"{row['label']:<34} {row['runs']:>4} {row['success_ever']:>5.2f} {row['success_final']:>5.2f} "
+        f"{best if best is not None else float('nan'):>8.2f} {row['test_reward_final_median']:>8.2f} "
+        f"{last('target_std'):>9.1f} {last('fit_rmse'):>9.2f} {row['s_per_iteration']:>6.2f} {row['compile_s']:>7.1f}",
+        flush=True)
+
+
+def _env(dof):
+  return envs_mjx.make_env("reacher", dof=dof, angles="absolute", kinematics="analytic")
+
+
+def _train_cfg(dof, iterations):
+  return dataclasses.replace(get_preset("default", dof).train, iterations=iterations)
+
+
+def tune(args):
+  os.makedirs(args.out, exist_ok=True)
+  env, cfg = _env(args.dof), _train_cfg(args.dof, args.iterations)
+  base = get_preset("default", args.dof).hparams
+  rates = _floats(args.learning_rates)
+  rows, curves, labels = [], {}, []
+  _print_header()
+  variants = [v for v in args.variants.split(",") if v]
+  for algo in args.algos.split(","):
+    make = {"deep_dpp": deep_dpp, "deep_fqi": deep_fqi}[algo]
+    for variant in variants:
+      learner = make(env.spec, **VARIANTS[variant])
+      metrics, sweep, seconds = run_cell(env, learner, cfg, base, _ints(args.seeds), {"learning_rate": rates})
+      for lr in rates:
+        idx = [i for i, g in enumerate(sweep.grid) if g["learning_rate"] == lr]
+        sub = {k: np.asarray(v)[idx] for k, v in metrics.items()}
+        label = f"{algo} {variant} lr={lr:g}"
+        row = _row(label, sub, None, seconds, cfg.iterations, algo=algo, variant=variant, learning_rate=lr,
+                   seeds=_ints(args.seeds), config=dataclasses.asdict(learner.config))
+        rows.append(row)
+        _print_row(row)
+        for k, v in sub.items():
+          curves.setdefault(k, []).append(v)
+        labels += [label] * len(idx)
+  stacked = {k: np.concatenate(v) for k, v in curves.items() if k in ("test_reward", "success")}
+  plot_learning_curves(os.path.join(args.out, f"tune_{args.dof}dof.png"), stacked, labels,
+                       title=f"deep learners, {args.dof}-DOF reacher (absolute), tuning seeds {args.seeds}",
+                       success_threshold=env.spec.success_threshold)
+  write_json(os.path.join(args.out, "tune.json"), dict(
+    command="tune", dof=args.dof, iterations=cfg.iterations, rollouts=cfg.rollouts, steps=cfg.steps,
+    device=device_name(), hparams={k: float(v) for k, v in base._asdict().items()}, rows=rows))
+
+
+def compare(args):
+  os.makedirs(args.out, exist_ok=True)
+  seeds = _ints(args.seeds)
+  deep_options = dict(steps=args.deep_steps)
+  rows = []
+  _print_header()
+  for dof in _ints(args.dofs):
+    env, cfg = _env(dof), _train_cfg(dof, args.iterations)
+    preset = get_preset("default", dof)
+    all_metrics, labels = {}, []
+    for algo in args.algos.split(","):
+      if algo == "kdpp":
+        learner, base = kdpp(env.spec, **preset.learner), preset.hparams
+      else:
+        make = {"deep_dpp": deep_dpp, "deep_fqi": deep_fqi}[algo]
+        rate = dict(pair.split("=") for pair in args.learning_rate.split(","))[algo]
+        learner, base = make(env.spec, **deep_options), preset.hparams._replace(learning_rate=float(rate))
+      metrics, _, seconds = run_cell(env, learner, cfg, base, seeds)
+      row = _row(f"{dof}-DOF {algo}", metrics, None, seconds, cfg.iterations, dof=dof, algo=algo, seeds=seeds,
+                 iterations=cfg.iterations, rollouts=cfg.rollouts, steps=cfg.steps,
+                 hparams={k: float(v) for k, v in base._asdict().items()},
+                 config=dataclasses.asdict(learner.config),
+                 curves={k: np.asarray(metrics[k], np.float64).mean(0).tolist() for k in ("test_reward", "success")})
+      rows.append(row)
+      _print_row(row)
+      for k in ("test_reward", "success"):
+        all_metrics.setdefault(k, []).append(np.asarray(metrics[k]))
+      labels += [algo] * len(seeds)
+    stacked = {k: np.concatenate(v) for k, v in all_metrics.items()}
+    plot_learning_curves(os.path.join(args.out, f"compare_{dof}dof.png"), stacked, labels,
+                         title=f"{dof}-DOF reacher (absolute angles), seeds {args.seeds}, T={cfg.iterations}",
+                         success_threshold=env.spec.success_threshold)
+    write_json(os.path.join(args.out, "compare.json"), dict(command="compare", device=device_name(), rows=rows))
+
+
+def main(argv=None):
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  sub = p.add_subparsers(dest="command", required=True)
+  t = sub.add_parser("tune", help="choose the deep learners' settings (seeds 0-3)")
+  t.add_argument("--dof", type=int, default=5)
+  t.add_argument("--seeds", default="0-3")
+  t.add_argument("--iterations", type=int, default=30)
+  t.add_argument("--algos", default="deep_dpp")
+  t.add_argument("--variants", default=",".join(VARIANTS))
+  t.add_argument("--learning-rates", default="3e-4,1e-3,3e-3")
+  t.add_argument("--out", default="docs/results/deep/tune")
+  c = sub.add_parser("compare", help="report Deep DPP vs KDPP vs deep FQI (seeds 10-14)")
+  c.add_argument("--dofs", default="5,10")
+  c.add_argument("--seeds", default="10-14")
+  c.add_argument("--iterations", type=int, default=30)
+  c.add_argument("--algos", default="deep_dpp,kdpp,deep_fqi")
+  c.add_argument("--learning-rate", default="deep_dpp=3e-3,deep_fqi=1e-3",
+                 help="per deep learner, ALGO=RATE,... (default: the tuned ones, docs/deep_dpp.md)")
+  c.add_argument("--deep-steps", type=int, default=1000, help="optimiser steps per iteration of the deep learners")
+  c.add_argument("--out", default="docs/results/deep/compare")
+  args = p.parse_args(argv)
+  {"tune": tune, "compare": compare}[args.command](args)
+
+
+if __name__ == "__main__":
+  main()
