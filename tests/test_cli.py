@@ -208,3 +208,15 @@ def test_on_nan_stop_keeps_the_last_good_checkpoint(tmp_path, capsys, monkeypatc
   assert not any(r["nan"] == "1" for r in rows if int(r["iteration"]) < done - 1)
   steps = sorted(int(p) for p in os.listdir(ckpt) if p.isdigit())
   assert steps and steps[-1] == done - 1  # the flagged chunk was not saved
+
+
+def test_resuming_into_an_out_with_metrics_needs_overwrite(checkpointed, capsys):
+  """The first run's metrics.csv is not replaced silently, not even by its own resume."""
+  ckpt = checkpointed[0]
+  first = os.path.join(os.path.dirname(ckpt), "first")
+  before, steps = open(os.path.join(first, "metrics.csv")).read(), sorted(os.listdir(ckpt))
+  assert cli.main([*SMALL, "--iterations", "6", "--checkpoint-dir", ckpt, "--resume", "--out", first]) == 2
+  err = capsys.readouterr().err
+  assert f"--out {first} already holds a run's metrics.csv: pass --overwrite" in err
+  assert open(os.path.join(first, "metrics.csv")).read() == before
+  assert sorted(os.listdir(ckpt)) == steps  # refused before the checkpoints were opened
