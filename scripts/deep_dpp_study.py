@@ -83,10 +83,10 @@ def _diagnostics(metrics):
   return out
 
 
-def _row(label, metrics, sweep_rows, seconds, iterations, **extra):
+def _row(label, metrics, sweep_rows, seconds, num_iterations, **extra):
   summary = summarise_runs(metrics)
   return dict(label=label, **extra, **summary, compile_s=seconds["compile_s"], run_s=seconds["run_s"],
-              s_per_iteration=seconds["run_s"] / iterations, diagnostics=_diagnostics(metrics))
+              s_per_iteration=seconds["run_s"] / num_iterations, diagnostics=_diagnostics(metrics))
 
 
 def _print_header():
@@ -102,6 +102,34 @@ def _print_row(row):
         f"{best if best is not None else float('nan'):>8.2f} {row['test_reward_final_median']:>8.2f} "
         f"{last('target_std'):>9.1f} {last('fit_rmse'):>9.2f} {row['s_per_iteration']:>6.2f} {row['compile_s']:>7.1f}",
         flush=True)
+
+
+def plot_diagnostics(path, rows, dof):
+  """Per iteration, medians over seeds: target spread, action gap, fit residual / spread."""
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+  for row in rows:
+    c = row["curves"]
+    if "target_std" in c:
+      axes[0].plot(c["target_std"], label=row["algo"])
+    if "action_gap" in c:
+      axes[1].plot(c["action_gap"], label=row["algo"])
+    if "fit_rmse" in c:
+      axes[2].plot(np.asarray(c["fit_rmse"]) / np.maximum(np.asarray(c["target_std"]), 1e-9), label=row["algo"])
+  for ax, title in zip(axes, ("target std (over the buffer)", "mean action gap max−min Ψ (or Q)", "fit RMSE / target std")):
+    ax.set_title(title, fontsize=9)
+    ax.set_xlabel("iteration")
+    ax.legend(fontsize=7)
+  axes[0].set_yscale("log")
+  axes[1].set_yscale("log")
+  fig.suptitle(f"{dof}-DOF reacher: numerics diagnostics (medians over seeds)", fontsize=10)
+  fig.tight_layout()
+  fig.savefig(path, dpi=110)
+  plt.close(fig)
 
 
 def _env(dof):
@@ -167,7 +195,8 @@ def compare(args):
                  iterations=cfg.iterations, rollouts=cfg.rollouts, steps=cfg.steps,
                  hparams={k: float(v) for k, v in base._asdict().items()},
                  config=dataclasses.asdict(learner.config),
-                 curves={k: np.asarray(metrics[k], np.float64).mean(0).tolist() for k in ("test_reward", "success")})
+                 curves={k: np.median(np.asarray(metrics[k], np.float64), axis=0).tolist()
+                         for k in ("test_reward", "success", *DIAGNOSTICS) if k in metrics})
       rows.append(row)
       _print_row(row)
       for k in ("test_reward", "success"):
@@ -177,6 +206,7 @@ def compare(args):
     plot_learning_curves(os.path.join(args.out, f"compare_{dof}dof.png"), stacked, labels,
                          title=f"{dof}-DOF reacher (absolute angles), seeds {args.seeds}, T={cfg.iterations}",
                          success_threshold=env.spec.success_threshold)
+    plot_diagnostics(os.path.join(args.out, f"diagnostics_{dof}dof.png"), [r for r in rows if r["dof"] == dof], dof)
     write_json(os.path.join(args.out, "compare.json"), dict(command="compare", device=device_name(), rows=rows))
 
 
