@@ -60,7 +60,7 @@ def fit_gaussian(thetas: jax.Array) -> ParamGaussian:
   """A.7–A.8: μ = Σ_j θ^[j]/S and Σ = Σ_j (θ^[j] − μ)(θ^[j] − μ)ᵀ/S from thetas [S, P], factored."""
   s = thetas.shape[0]
   mean = jnp.mean(thetas, axis=0)
-  return ParamGaussian(mean, (thetas - mean).T / jnp.sqrt(jnp.asarray(s, thetas.dtype)))
+  return ParamGaussian(mean, (thetas - mean[None]).T / jnp.sqrt(jnp.asarray(s, thetas.dtype)))
 
 
 def covariance(g: ParamGaussian) -> jax.Array:
@@ -71,7 +71,7 @@ def covariance(g: ParamGaussian) -> jax.Array:
 def sample(g: ParamGaussian, key: jax.Array, n: int) -> jax.Array:
   """n draws θ = mean + dev z, z ~ N(0, I_S): exact for a rank-deficient Σ. → [n, P]."""
   z = jax.random.normal(key, (n, g.dev.shape[1]), g.dev.dtype)
-  return g.mean + jnp.matmul(z, g.dev.T, precision=_HI)
+  return g.mean[None] + jnp.matmul(z, g.dev.T, precision=_HI)
 
 
 def cholesky(a: jax.Array) -> jax.Array:

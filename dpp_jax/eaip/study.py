@@ -24,7 +24,7 @@ X_ONLY = (0,)  # X observed (the human part), Y predicted (the robot part)
 class Settings(NamedTuple):
   """The study's constants (the appendix gives none)."""
 
-  noise_var: float = 1e6  # σ² of A.10 in (px/time²)²: forcing terms here are ~1e4–1e5
+  noise_var: float = 1e8  # σ² of A.10 in (px/time²)²: forcing terms here are ~1e4–1e5; smaller σ² overfits short observations
   env_noise_var: float = 1.0  # px², the height read with ~1 px accuracy
   lengths: tuple[int, ...] = (10, 25, 50, 75, 100, 150, 200, 300, 400, 500)
 
