@@ -95,5 +95,8 @@ def test_notebook_executes(path, kernel_manager):
   outputs = "".join(o.get("text", "") for o in nb.cells[-2].outputs if o.output_type == "stream")
   if path.name == "quickstart.ipynb":
     assert "all checks passed" in outputs
+  if path.name == "eaip.ipynb":  # and close its kernel: nbclient leaves a kernel it was handed running
+    assert "eaip checks passed" in outputs
+    kernel_manager.shutdown_kernel(now=True)
   if path.name == "deep_dpp.ipynb":
     assert "all checks passed" in outputs
