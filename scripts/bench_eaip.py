@@ -34,7 +34,10 @@ def main():
   p.add_argument("--baseline-queries", type=int, default=100)
   p.add_argument("--reps", type=int, default=3)
   args = p.parse_args()
-  from dtw import dtw  # test extra
+  try:
+    from dtw import dtw  # the test extra; absent on the GPU image unless carried
+  except ImportError:
+    dtw = None
 
   train, test = toy.train_test(0)
   cfg = eaip.dmp_config(toy.N_STEPS)
@@ -56,16 +59,17 @@ def main():
   t0 = time.perf_counter(); jax.block_until_ready(pred()); c_pred = time.perf_counter() - t0
   s_phase, s_pred = _best(phase, args.reps), _best(pred, args.reps)
 
-  nb = min(args.baseline_queries, b)
-  t0 = time.perf_counter()
-  t_base = [dtw(queries[i, : lengths[i]], ref, open_end=True).index2[-1] for i in range(nb)]
-  s_base = (time.perf_counter() - t0) / nb
-  ours = np.asarray(phase()[0][:nb])
-  agree = float(np.mean(ours == np.asarray(t_base)))
+  nb = min(args.baseline_queries, b) if dtw is not None else 0
+  s_base, agree = float("nan"), float("nan")
+  if nb:
+    t0 = time.perf_counter()
+    t_base = [dtw(queries[i, : lengths[i]], ref, open_end=True).index2[-1] for i in range(nb)]
+    s_base = (time.perf_counter() - t0) / nb
+    agree = float(np.mean(np.asarray(phase()[0][:nb]) == np.asarray(t_base)))
 
   rows = [("ours: phase (A.5), one call", b / s_phase, s_phase, c_phase),
           ("ours: phase + posterior (A.14), one call", b / s_pred, s_pred, c_pred),
-          (f"dtw-python open_end, loop of {nb}", 1 / s_base, s_base * b, float("nan"))]
+          (f"dtw-python open_end, loop of {nb}", 1 / s_base, s_base * b, float("nan"))][: 3 if nb else 2]
   print(f"device: {jax.devices()[0].device_kind}, CPU cores: {os.cpu_count()}, queries: {b}, reference: {t} steps")
   print(f"{'method':<44} {'queries/s':>10} {'s per 1000':>11} {'first call s':>13} {'× dtw-python':>13}")
   for name, qps, sec, first in rows:

@@ -65,6 +65,7 @@ for s in "$@"; do
                  --eta-explore 10 --state-bandwidth 2 --reps "${CAP_REPS:-5}" --out /tmp/res/cap_tuned ;;
     deep) stage deep 400 python3 scripts/deep_dpp_study.py compare --dofs "${DEEP_DOFS:-5,10,20,40}" \
             --seeds "${DEEP_SEEDS:-10-29}" --out /tmp/res/deep ;;  # docs/deep_dpp.md; needs optax (a wheel in .whl)
+    eaip) stage eaip 120 python3 scripts/bench_eaip.py --queries 1000 --baseline-queries 100 ;;  # dtw-python row only if its wheel is carried
     render) MUJOCO_GL=egl stage render 40 python3 scripts/render_hand.py --gl egl --task finger \
               --checkpoint /tmp/ckpt/finger --out /tmp/res/render ;;
     *) echo "unknown stage $s" | tee -a "$OUT/stages.txt" ;;
