@@ -175,6 +175,20 @@ def test_condition_float32_close_to_float64():
   np.testing.assert_allclose(np.asarray(post.mean), ref_mean, rtol=1e-4, atol=1e-4 * np.abs(ref_mean).max())
 
 
+def test_condition_float32_with_nearly_noiseless_rows():
+  # Precisions of 1e8: cond(Λ) ~ 1e9, past a float32 Cholesky; the QR of [R^½ΩD; I] copes.
+  thetas, omega, f, prec = _problem(np.random.default_rng(13))
+  prec = prec * 1e8
+  with jax.enable_x64(True):
+    ref = ip.condition(ip.fit_gaussian(jnp.asarray(thetas)), jnp.asarray(omega), jnp.asarray(f), jnp.asarray(prec))
+    ref_mean, ref_cov = np.asarray(ref.mean), np.asarray(ip.covariance(ref))
+  post = ip.condition(ip.fit_gaussian(jnp.asarray(thetas, jnp.float32)), jnp.asarray(omega, jnp.float32),
+                      jnp.asarray(f, jnp.float32), jnp.asarray(prec, jnp.float32))
+  scale = np.abs(thetas).max()
+  np.testing.assert_allclose(np.asarray(post.mean), ref_mean, atol=1e-3 * scale)
+  np.testing.assert_allclose(np.asarray(ip.covariance(post)), ref_cov, atol=1e-4 * scale**2)
+
+
 def test_condition_matches_a_sampled_joint_gaussian():
   # Draw (θ, F) jointly from the singular prior and the noise model; the regression of θ
   # on the observed rows of F estimates E[θ | F] independently of A.14's algebra.

@@ -25,7 +25,9 @@ Conventions:
     likelihood p(Y*|θ)), whose conditional is A.14. `condition` evaluates A.14 through the
     push-through identity Σ_θΩᵀA⁻¹ = D(I + DᵀΩᵀRΩD)⁻¹DᵀΩᵀR (R = diag p): the posterior is
     θ = μ + D z, z ~ N(Λ⁻¹DᵀΩᵀR(F − Ωμ_θ), Λ⁻¹), Λ = I_S + DᵀΩᵀRΩD ⪰ I_S, well posed for
-    any rank of Σ_θ and any number of observed rows (its eigenvalues are ≥ 1).
+    any rank of Σ_θ and any number of observed rows (its eigenvalues are ≥ 1). Λ is
+    factored by a QR of [R^½ΩD; I_S] (Householder), so float32 copes with precisions whose
+    Λ would be too ill-conditioned for a Cholesky factorisation.
   - Phase estimation (A.5) aligns the observed DoFs of the query with the same DoFs of a
     reference movement: by default the mean of the training demonstrations.
   - The observed human part is resampled (linear interpolation) from its n samples onto the
@@ -74,21 +76,26 @@ def sample(g: ParamGaussian, key: jax.Array, n: int) -> jax.Array:
   return g.mean[None] + jnp.matmul(z, g.dev.T, precision=_HI)
 
 
-def cholesky(a: jax.Array) -> jax.Array:
-  """Lower Cholesky factor of a small SPD matrix [S, S], as a `lax.fori_loop` over columns.
+def householder_r(m: jax.Array, n_cols: int) -> jax.Array:
+  """Triangularise the first ``n_cols`` columns of m [K, C] by Householder reflections: Qᵀm.
 
-  Pure XLA on purpose: jaxlib's CPU LAPACK calls (OpenBLAS, pinned to one thread by
-  `dpp_jax._xla_flags`) were seen to hang inside vmapped programs here; S ≤ a few hundred.
+  Returns Qᵀm [K, C]: its leading [n_cols, n_cols] block is R (upper triangular) of m's
+  first n_cols columns, the rest of its first n_cols rows is Qᵀ applied to the other
+  columns. Pure XLA (a `lax.fori_loop` over columns) on purpose: jaxlib's CPU LAPACK calls
+  (OpenBLAS, pinned to one thread by `dpp_jax._xla_flags`) were seen to hang inside
+  vmapped programs here.
   """
-  n = a.shape[0]
-  rows = jnp.arange(n)
+  rows = jnp.arange(m.shape[0])
 
-  def column(j, l):
-    v = a[:, j] - jnp.matmul(l, l[j], precision=_HI)
-    col = jnp.where(rows >= j, v / jnp.sqrt(v[j]), jnp.zeros_like(v))
-    return l.at[:, j].set(col)
+  def reflect(j, a):
+    x = jnp.where(rows >= j, a[:, j], jnp.zeros_like(a[:, j]))
+    norm = jnp.sqrt(jnp.sum(x * x))
+    sign = jnp.where(x[j] >= 0, 1.0, -1.0).astype(a.dtype)
+    v = x.at[j].add(sign * norm)
+    v = v / jnp.sqrt(jnp.sum(v * v))
+    return a - 2.0 * jnp.outer(v, jnp.matmul(v, a, precision=_HI))
 
-  return jax.lax.fori_loop(0, n, column, jnp.zeros_like(a))
+  return jax.lax.fori_loop(0, n_cols, reflect, m)
 
 
 def solve_lower(l: jax.Array, b: jax.Array) -> jax.Array:
@@ -116,17 +123,22 @@ def condition(g: ParamGaussian, omega: jax.Array, f_obs: jax.Array, precision: j
   """Posterior p(θ | F) of A.14 for F = Ωθ + ε, ε ~ N(0, diag(1/precision)).
 
   omega [K, P], f_obs [K], precision [K] (≥ 0; 0 marks an unobserved row). Evaluated in the
-  S-dimensional coordinates z of θ = μ + Dz (module notes): Λ = I + BᵀB with B = R^½ΩD,
-  Λ = LLᵀ, z̄ = Λ⁻¹Bᵀ R^½(F − Ωμ), posterior factor D L⁻ᵀ. Λ ⪰ I keeps L well conditioned.
+  S-dimensional coordinates z of θ = μ + Dz (module notes): with B = R^½ΩD and
+  r = R^½(F − Ωμ), z̄ = argmin ‖Bz − r‖² + ‖z‖² = Λ⁻¹Bᵀr, Λ = I + BᵀB = 𝐑ᵀ𝐑 from a QR of
+  [B; I] (never forming Λ, whose condition number is the square of 𝐑's), and the
+  posterior factor is D𝐑⁻¹ (D Λ⁻¹ Dᵀ = (D𝐑⁻¹)(D𝐑⁻¹)ᵀ).
   """
   s = g.dev.shape[1]
   sqrt_p = jnp.sqrt(precision)
-  b = sqrt_p[:, None] * jnp.matmul(omega, g.dev, precision=_HI)  # R^½ΩD, [K, S]
+  b = sqrt_p[:, None] * jnp.matmul(omega, g.dev, precision=_HI)  # [K, S]
   resid = sqrt_p * (f_obs - jnp.matmul(omega, g.mean, precision=_HI))
-  lam = jnp.eye(s, dtype=b.dtype) + jnp.matmul(b.T, b, precision=_HI)
-  l = cholesky(lam)
-  z = solve_upper(l.T, solve_lower(l, jnp.matmul(b.T, resid, precision=_HI)))
-  dev = solve_lower(l, g.dev.T).T  # D L⁻ᵀ: D Λ⁻¹ Dᵀ = (D L⁻ᵀ)(D L⁻ᵀ)ᵀ
+  stacked = jnp.concatenate([
+    jnp.concatenate([b, resid[:, None]], axis=1),
+    jnp.concatenate([jnp.eye(s, dtype=b.dtype), jnp.zeros((s, 1), b.dtype)], axis=1)])
+  qtm = householder_r(stacked, s)
+  r = jnp.triu(qtm[:s, :s])
+  z = solve_upper(r, qtm[:s, s])
+  dev = solve_lower(r.T, g.dev.T).T  # D𝐑⁻¹
   return ParamGaussian(g.mean + jnp.matmul(g.dev, z, precision=_HI), dev)
 
 
@@ -185,11 +197,13 @@ def predict_one(prior: ParamGaussian, reference: jax.Array, query: jax.Array, le
   obs_idx = np.asarray(observed, dtype=np.int32)
   t_star, _ = dtw.open_end_dtw(query, reference[:, obs_idx], length)
   f, valid = jax.vmap(observed_forcing, in_axes=(1, None, None, None, None))(query, length, t_star, n_steps, config)
-  f_all = jnp.zeros((n_dofs, n_steps), f.dtype).at[obs_idx].set(f)
-  prec = jnp.zeros((n_dofs, n_steps), f.dtype).at[obs_idx].set(valid.astype(f.dtype) / noise_var)
-  f_obs = jnp.concatenate([f_all.reshape(-1), env])
-  precision = jnp.concatenate([prec.reshape(-1), jnp.full((n_env,), 1.0, f.dtype) / env_noise_var])
-  omega = observation_matrix(n_steps, n_dofs, n_env, config, f.dtype)
+  # The robot's rows of A.12 have precision 0 for every query: drop them statically.
+  rows = np.concatenate([np.arange(d * n_steps, (d + 1) * n_steps) for d in observed]
+                        + [n_dofs * n_steps + np.arange(n_env)])
+  omega = observation_matrix(n_steps, n_dofs, n_env, config, f.dtype)[rows]
+  f_obs = jnp.concatenate([f.reshape(-1), env])
+  precision = jnp.concatenate([(valid.astype(f.dtype) / noise_var).reshape(-1),
+                               jnp.full((n_env,), 1.0, f.dtype) / env_noise_var])
   post = condition(prior, omega, f_obs, precision)
   return Prediction(post, t_star, dmp.phase(t_star, config))
 
