@@ -60,10 +60,10 @@ def fig_a4(results: dict, lengths: Sequence[int], path):
   for ax, obs, title in zip(axes, ("full", "x_only"), ("(a) full observation", "(b) X only")):
     for name, label in (("ip", "IPs"), ("eaip", "EaIPs")):
       err = results[f"{name}_{obs}"]
-      ax.errorbar(lengths, err.mean(1), yerr=err.std(1), marker="o", capsize=2, label=label)
+      ax.errorbar(lengths, err.mean(1), yerr=err.std(1) / np.sqrt(err.shape[1]), marker="o", capsize=2, label=label)
     ax.set(xlabel="observed length (steps)", title=title, yscale="log")
     ax.legend()
-  axes[0].set_ylabel("DTW distance / T (px)")
+  axes[0].set_ylabel("DTW distance / T (px), mean ± s.e.m.")
   fig.tight_layout()
   fig.savefig(path, dpi=120)
   plt.close(fig)
