@@ -12,7 +12,6 @@ import json
 import pathlib
 import time
 
-import numpy as np
 
 import dpp_jax.eaip as eaip
 from dpp_jax.eaip import plots, study, toy

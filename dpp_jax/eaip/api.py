@@ -58,7 +58,7 @@ def _positive(name: str, value) -> float:
   return v
 
 
-def _demos(name: str, demos, config: DMPConfig) -> np.ndarray:
+def _demos(name: str, demos) -> np.ndarray:
   if isinstance(demos, (list, tuple)):
     lengths = {np.shape(d)[0] if np.ndim(d) else 0 for d in demos}
     if len(lengths) > 1:
@@ -85,7 +85,7 @@ def fit_dmp(demo, config: DMPConfig = DMPConfig()) -> jax.Array:
   dmp.validate_config(config)
   arr = _float_array("demo", demo)
   squeeze = arr.ndim == 1
-  arr = _demos("demo", arr[None], config)
+  arr = _demos("demo", arr[None])
   out = _fit_dmps(_as_jax(arr), config)[0]
   return out[0] if squeeze else out
 
@@ -122,7 +122,7 @@ def rollout(theta, y0, n_steps: int, config: DMPConfig = DMPConfig()) -> jax.Arr
 def fit(demos, config: DMPConfig = DMPConfig(), env=None) -> IPModel:
   """Fit an IP (``env`` None) or an EaIP (``env`` [S, E] or [S]) to demos [S, T, N] (A.6–A.8)."""
   dmp.validate_config(config)
-  arr = _demos("demos", demos, config)
+  arr = _demos("demos", demos)
   s = arr.shape[0]
   if s < 2:
     raise ValueError(f"demos: need at least 2 demonstrations for a covariance (A.8), got {s}")
