@@ -266,6 +266,7 @@ def main(argv=None) -> int:
           f"(T={T}, I={train_cfg.rollouts}, J={train_cfg.steps}), devices: {jax.devices()}")
     if resumed is not None:
       print(f"dpp-train: resuming from iteration {resumed.step} in {checkpointer.directory}")
+    print("dpp-train: compiling the training program (XLA); the first progress comes after it", flush=True)
   for step, reason in () if resumed is None else resumed.skipped:
     print(f"dpp-train: warning: skipped damaged checkpoint step {step}: {reason}", file=sys.stderr)
 
@@ -323,7 +324,7 @@ def main(argv=None) -> int:
     summary["active_set_full_runs"] = int(np.asarray(metrics["active_full"], bool).any(axis=1).sum())
   write_json(os.path.join(args.out, "summary.json"), summary)
   print(f"dpp-train: success ever {ever.mean():.0%}, at the final iteration {success[:, -1].mean():.0%}; "
-        f"wrote {args.out}/metrics.csv and {args.out}/learning_curve.png ({seconds[-1]:.1f}s)")
+        f"wrote {args.out}/metrics.csv, learning_curve.png and summary.json ({seconds[-1]:.1f}s)")
   if summary.get("dictionary_full_runs"):
     print(f"dpp-train: warning: the dictionary filled up (capacity {learner.config.capacity}) in "
           f"{summary['dictionary_full_runs']} run(s); later candidates were not added", file=sys.stderr)

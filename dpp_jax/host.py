@@ -64,7 +64,7 @@ from dpp_jax.buffer import Transitions, buffer_add
 from dpp_jax.env import EnvSpec
 from dpp_jax.hparams import HParams, validate_hparams
 from dpp_jax.learners.base import Learner
-from dpp_jax.train import TrainConfig, TrainState, initial_state
+from dpp_jax.train import TrainConfig, TrainState, exploration_logits, initial_state
 
 Callback = Callable[[int, TrainState, dict], Any]
 
@@ -212,7 +212,7 @@ def make_host_trainer(
     """One action: greedy argmax Ψ, or a draw from softmax(η_explore·Ψ) (zero logits,
     i.e. uniform, when `uniform`), exactly as `dpp_jax.train.rollout` picks it."""
     psi = learner.preferences(learner_state, hparams, obs)
-    logits = jnp.where(uniform, jnp.zeros_like(psi), hparams.eta_explore * psi)
+    logits = exploration_logits(psi, hparams, uniform)
     sampled = jax.random.categorical(key, logits).astype(jnp.int32)
     return jnp.where(greedy, operators.greedy_action(psi).astype(jnp.int32), sampled)
 

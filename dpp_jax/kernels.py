@@ -199,6 +199,70 @@ def _masked(values: jax.Array, mask: ArrayLike | None, axis: int) -> jax.Array:
   return jnp.where(m, values, 0)
 
 
+def state_kernel_rows(
+    states: ArrayLike,
+    dict_states: ArrayLike,
+    state_bandwidth: ArrayLike,
+    *,
+    mask: ArrayLike | None = None,
+    center: ArrayLike | None = None,
+) -> jax.Array:
+  """K_s[n, c] = k_s(s_n, s̃_c): the state half of the factorised kernel (eq. 3.18).
+
+  Args:
+    states: [N, d_s] query states.
+    dict_states: [C, d_s] dictionary states.
+    state_bandwidth: ρ_s, scalar or [d_s].
+    mask: optional [C] bool; masked-out slots give 0.
+    center: the point subtracted before the distances (default: the masked centroid of
+      `dict_states`).
+
+  Returns:
+    [N, C] kernel values.
+  """
+  if center is None:
+    center = masked_mean(dict_states, mask)
+  return _masked(gaussian_kernel_matrix(states, dict_states, state_bandwidth, center=center), mask, axis=1)
+
+
+def action_kernel_table(
+    dict_actions: ArrayLike,
+    action_table: ArrayLike,
+    action_bandwidth: ArrayLike,
+    *,
+    mask: ArrayLike | None = None,
+) -> jax.Array:
+  """K_a[c, a] = k_a(ã_c, table_a): the action half of the factorised kernel, for every
+  dictionary entry and every discrete action. Action encodings are O(1), so no centring.
+
+  Args:
+    dict_actions: [C, d_a] dictionary action encodings.
+    action_table: [A, d_a] encoding of every action.
+    action_bandwidth: ρ_a, scalar or [d_a].
+    mask: optional [C] bool; masked-out slots give 0.
+
+  Returns:
+    [C, A] kernel values.
+  """
+  return _masked(gaussian_kernel_matrix(dict_actions, action_table, action_bandwidth), mask, axis=0)
+
+
+def preferences_from_rows(state_rows: jax.Array, action_weights: jax.Array, offset=0.0, *,
+                          precision=HIGHEST) -> jax.Array:
+  """Ψ̂[n, a] = b + Σ_c K_s[n, c]·α_c·K_a[c, a] (eq. 5.3 factorised) as one matmul.
+
+  Args:
+    state_rows: [N, C] K_s (`state_kernel_rows`).
+    action_weights: [C, A] α_c·K_a[c, a], cached by the kernel learners once per iteration.
+    offset: the prior b added to every value.
+    precision: matmul precision.
+
+  Returns:
+    [N, A] preferences. Cost O(N·C·A), never an [N, A, C] tensor.
+  """
+  return jnp.matmul(state_rows, action_weights, precision=precision) + offset
+
+
 def factorized_features_batch(
     dict_states: ArrayLike,
     dict_actions: ArrayLike,
@@ -226,11 +290,9 @@ def factorized_features_batch(
   Returns:
     [N, C] features.
   """
-  k_s = gaussian_kernel_matrix(states, dict_states, state_bandwidth,
-                               center=masked_mean(dict_states, mask))
-  k_a = gaussian_kernel_matrix(actions, dict_actions, action_bandwidth,
-                               center=masked_mean(dict_actions, mask))
-  return _masked(k_s * k_a, mask, axis=1)
+  k_s = state_kernel_rows(states, dict_states, state_bandwidth, mask=mask)
+  k_a = _masked(gaussian_kernel_matrix(actions, dict_actions, action_bandwidth), mask, axis=1)
+  return k_s * k_a
 
 
 def factorized_features(
@@ -279,7 +341,7 @@ def factorized_preferences_batch(
   """Ψ̂(s_n, a) = k([s_n, a])ᵀ α (eq. 5.3) for N states and every action, as two matmuls.
 
     Ψ̂[n, a] = Σ_c α_c k_s(s_n, s̃_c) k_a(ã_c, table_a)
-            = ((k_s(S, D_s) ⊙ α) @ k_a(D_a, table))[n, a]
+            = (k_s(S, D_s) @ (α ⊙ k_a(D_a, table)))[n, a]
 
   with k_s(S, D_s) [N, C] and k_a(D_a, table) [C, A]: cost O(NC(d_s + A) + CA·d_a), never
   an [N, A, C] or [A, C, d] tensor.
@@ -299,15 +361,10 @@ def factorized_preferences_batch(
   Returns:
     [N, A] action preferences.
   """
-  weights = jnp.asarray(weights)
-  k_s = gaussian_kernel_matrix(states, dict_states, state_bandwidth,
-                               center=masked_mean(dict_states, mask))
-  k_a = gaussian_kernel_matrix(dict_actions, action_table, action_bandwidth,
-                               center=masked_mean(dict_actions, mask))
-  k_s = _masked(k_s, mask, axis=1)
-  k_a = _masked(k_a, mask, axis=0)
-  w = _masked(weights, mask, axis=0)
-  return jnp.matmul(k_s * w[None, :], k_a, precision=precision)
+  w = _masked(jnp.asarray(weights), mask, axis=0)
+  k_s = state_kernel_rows(states, dict_states, state_bandwidth, mask=mask)
+  k_a = action_kernel_table(dict_actions, action_table, action_bandwidth, mask=mask)
+  return preferences_from_rows(k_s, w[:, None] * k_a, precision=precision)
 
 
 def factorized_preferences(

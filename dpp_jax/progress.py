@@ -15,6 +15,7 @@ Metrics arrive as NumPy [n] (one run) or [B, n] (a sweep) per chunk.
 from __future__ import annotations
 
 import sys
+import time
 from typing import Any, Mapping
 
 import numpy as np
@@ -47,14 +48,20 @@ def format_iteration_line(iteration: int, total: int, summary: Mapping, seconds:
 
 
 class LinePrinter:
-  """Prints one line per iteration of every chunk (seconds: at the end of its chunk)."""
+  """Prints one line per iteration of every chunk (seconds: at the end of its chunk), and
+  a line saying the first chunk compiles (no output comes for that long otherwise)."""
 
   def __init__(self, file=None):
     self.file = file
+    self._announced = False
 
   def __call__(self, info) -> None:
     file = self.file or sys.stdout
     n = np.asarray(info.chunk_metrics["test_reward"]).shape[-1]
+    if not self._announced and info.iteration == n:  # a fresh run's first chunk
+      self._announced = True
+      print(f"compiled and ran the first chunk in {info.elapsed:.1f}s (XLA compilation included)", file=file,
+            flush=True)
     first = info.iteration - n
     for j in range(n):
       line = format_iteration_line(first + j + 1, info.total, iteration_summary(info.chunk_metrics, j), info.elapsed)
@@ -75,19 +82,49 @@ class ProgressBar:
   """
 
   def __init__(self, total: int, initial: int = 0, desc: str = "train", file=None, **tqdm_kwargs):
+    import shutil
+    import threading
+
     from tqdm.auto import tqdm
 
-    self.bar = tqdm(total=total, initial=initial, desc=desc, unit="it", file=file or sys.stderr, dynamic_ncols=True, **tqdm_kwargs)
+    stream = file or sys.stderr
+    # A terminal that reports 0 columns would get an empty bar: fall back to 80.
+    sized = shutil.get_terminal_size((80, 24)).columns > 0
+    self.desc = desc
+    self.bar = tqdm(total=total, initial=initial, desc=f"{desc} (compiling…)", unit="it", file=stream,
+                    dynamic_ncols=sized, ncols=None if sized else 80, **tqdm_kwargs)
+    self._started = time.monotonic()
+    self._first = threading.Event()
+    self._ticker = threading.Thread(target=self._tick, daemon=True)
+    self._ticker.start()
+
+  def _tick(self) -> None:
+    """Until the first chunk is back: 'compiling… Ns' once a second (the call is in XLA)."""
+    while not self._first.wait(1.0):
+      self.bar.set_description_str(f"{self.desc} (compiling… {time.monotonic() - self._started:.0f}s)")
 
   def __call__(self, info) -> None:
+    if not self._first.is_set():
+      self._first.set()
+      self.bar.set_description_str(f"{self.desc} (compiled in {time.monotonic() - self._started:.0f}s)")
+      # The ETA is computed from the iterations after the first chunk, which held compilation.
+      self.bar.update(info.iteration - self.bar.n)
+      self.bar.initial, self.bar.start_t = self.bar.n, self.bar._time()
+      self.bar.last_print_n, self.bar.last_print_t = self.bar.n, self.bar.start_t
+      self._postfix(info)
+      return
+    self._postfix(info)
+    self.bar.update(info.iteration - self.bar.n)
+
+  def _postfix(self, info) -> None:
     s = iteration_summary(info.chunk_metrics)
     postfix = {"reward": f"{s['reward_mean']:.3g}", "best": f"{s['reward_best']:.3g}"}
     if "successes" in s:
       postfix["success"] = f"{s['successes']}/{s['runs']}"
     self.bar.set_postfix(postfix, refresh=False)
-    self.bar.update(info.iteration - self.bar.n)
 
   def close(self) -> None:
+    self._first.set()
     self.bar.close()
 
 

@@ -88,6 +88,40 @@ def summarise_runs(metrics: Mapping[str, np.ndarray]) -> dict:
   return out
 
 
+def retention_diagnostics(metrics: Mapping[str, np.ndarray], success_threshold: float = -1.0) -> dict:
+  """How runs that succeeded keep (or lose) it: over the iterations after each run's first
+  success, the share that succeed again, the share of losses that are near misses (test
+  reward within 5× the threshold) rather than gross failures, and, for the iterations that
+  lose it against those that keep it, the mean number of dictionary entries added and the
+  share that needed solve jitter.
+
+  Args:
+    metrics: name -> [B, T] arrays (``success``, ``test_reward``; ``dictionary_added`` and
+      ``solve_jitter`` where present).
+    success_threshold: the env's success threshold (a near miss: threshold·5 < r ≤ threshold).
+
+  Returns:
+    dict of floats (None where no run succeeded or nothing was lost).
+  """
+  success = np.asarray(metrics["success"], bool)
+  reward = np.asarray(metrics["test_reward"], np.float64)
+  ever = success.any(axis=1)
+  first = np.argmax(success, axis=1)
+  after = (np.arange(success.shape[1])[None, :] > first[:, None]) & ever[:, None]
+  kept, lost = after & success, after & ~success
+  out = dict(after_iterations=int(after.sum()), retention=float(kept.sum() / after.sum()) if after.any() else None)
+  near = lost & (reward > 5 * success_threshold)
+  out["lost_near_miss_share"] = float(near.sum() / lost.sum()) if lost.any() else None
+  out["lost_reward_median"] = float(np.median(reward[lost])) if lost.any() else None
+  for name, key in (("added", "dictionary_added"), ("jitter", "solve_jitter")):
+    if key in metrics:
+      x = np.asarray(metrics[key], np.float64)
+      x = x > 0 if name == "jitter" else x
+      out[f"{name}_when_lost"] = float(x[lost].mean()) if lost.any() else None
+      out[f"{name}_when_kept"] = float(x[kept].mean()) if kept.any() else None
+  return out
+
+
 def summarise_grid(metrics: Mapping[str, np.ndarray], sweep) -> list[dict]:
   """`summarise_runs` per grid point of a `Sweep` (runs r // S), each row with its
   ``grid`` values, the runs that needed solve jitter and the success at the last
@@ -101,6 +135,7 @@ def summarise_grid(metrics: Mapping[str, np.ndarray], sweep) -> list[dict]:
     row = dict(grid=dict(point), **summarise_runs(group))
     jitter = np.asarray(group.get("solve_jitter", np.zeros(1)))
     row["jitter_runs"] = int((jitter > 0).reshape(len(idx), -1).any(axis=1).sum()) if jitter.ndim == 2 else 0
+    row.update(retention_diagnostics(group))
     if "best_success" in group:
       row["best_success_final"] = float(np.asarray(group["best_success"], bool)[:, -1].mean())
     rows.append(row)

@@ -32,6 +32,7 @@ gives exactly the arrays of one `train` call.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -41,7 +42,7 @@ import numpy as np
 from dpp_jax import operators
 from dpp_jax.buffer import Buffer, Transitions, buffer_add, buffer_init
 from dpp_jax.env import Env
-from dpp_jax.hparams import HParams, check_positive_int, validate_hparams
+from dpp_jax.hparams import HParams, check_positive_int, hparams_violations, validate_hparams
 from dpp_jax.learners.base import Learner, policy_snapshot
 
 
@@ -242,80 +243,145 @@ def hold_after_success(old: TrainState, new: TrainState, metrics: dict) -> tuple
   return state, dict(reported, stopped=stopped)
 
 
-def make_trainer(env: Env, learner: Learner, config: TrainConfig, env_params: Any = None) -> Trainer:
-  """Builds `init`, `run` and `train` for one environment, learner and static config."""
+class Loop(NamedTuple):
+  """The static pieces of one training loop. `make_trainer` builds it; its hooks are where
+  the loops of the library differ (Algorithm 3's sampled loop, `dpp_jax.train_sampled`,
+  uses its own `collect` and `add_to_buffer`).
+
+  Attributes:
+    env: the environment.
+    params: its parameters for exploration.
+    eval_params: its parameters for the greedy test (default: `params`).
+    learner: the learner.
+    config: the static `TrainConfig` (T, I, J, first-iteration rule, keeping options).
+    collect: ``(loop, learner_state, hparams, key, iteration) -> Transitions``, the
+      iteration's new samples (default `collect_rollouts`).
+    evaluate: ``(loop, learner_state, hparams, key) -> []`` the test reward (default
+      `greedy_test`).
+    add_to_buffer: ``(buffer, batch) -> buffer`` (default `buffer_add`: sample reuse).
+    buffer_capacity: rows of the reuse buffer (default T·I·J).
+  """
+
+  env: Env
+  params: Any
+  eval_params: Any
+  learner: Learner
+  config: TrainConfig
+  collect: Callable
+  evaluate: Callable
+  add_to_buffer: Callable
+  buffer_capacity: int
+
+
+def collect_rollouts(loop: Loop, learner_state, hparams: HParams, key, iteration) -> Transitions:
+  """Step 1: I exploration rollouts of J steps (vmapped), flattened to [I·J] samples;
+  uniform at random in iteration 0 when `TrainConfig.random_first_iteration` (§5.1.4)."""
+  config, learner = loop.config, loop.learner
+  uniform = jnp.logical_and(config.random_first_iteration, iteration == 0)
+
+  def logits_fn(obs):
+    return exploration_logits(learner.preferences(learner_state, hparams, obs), hparams, uniform)
+
+  keys = jax.random.split(key, config.rollouts)
+  traj, _ = jax.vmap(lambda k: rollout(loop.env, loop.params, logits_fn, k, config.steps, greedy=False))(keys)
+  return jax.tree.map(lambda x: x.reshape((config.rollouts * config.steps,) + x.shape[2:]), traj)
+
+
+def greedy_test(loop: Loop, learner_state, hparams: HParams, key):
+  """Step 4: the test reward of a greedy rollout of J steps (`test_score` of the spec's
+  `test_metric`)."""
+  logits_fn = lambda obs: loop.learner.preferences(learner_state, hparams, obs)  # noqa: E731
+  traj, _ = rollout(loop.env, loop.eval_params, logits_fn, key, loop.config.steps, greedy=True)
+  return test_score(traj.reward, loop.env.spec.test_metric)
+
+
+def learn(loop: Loop, hparams: HParams, state: TrainState):
+  """One iteration of the loop (module docstring, 1–4) and the best-policy update."""
+  spec, learner = loop.env.spec, loop.learner
+  key, key_collect, key_test = jax.random.split(state.key, 3)
+  batch = loop.collect(loop, state.learner_state, hparams, key_collect, state.iteration)
+  buffer = loop.add_to_buffer(state.buffer, batch)
+  learner_state, fit_metrics = learner.fit(state.learner_state, buffer, batch, hparams)
+  test_reward = loop.evaluate(loop, learner_state, hparams, key_test)
+  metrics = iteration_metrics(fit_metrics, test_reward, batch, spec, state.iteration)
+  # Traced hyperparameters cannot be checked before the call; the mask flags them in the
+  # metrics (`hparams.raise_for_violations`; `train_with_checkpoints` raises on it).
+  metrics["invalid_hparams"] = hparams_violations(hparams)
+  best = state.best
+  if loop.config.keep_best:
+    best, metrics = update_best(learner, best, learner_state, metrics, spec.success_threshold)
+  return state._replace(learner_state=learner_state, buffer=buffer, key=key, iteration=state.iteration + 1,
+                        best=best), metrics
+
+
+def loop_iteration(loop: Loop, hparams: HParams, state: TrainState, _=None):
+  """`learn`, then the stopping protocol when asked for (the scan body)."""
+  new_state, metrics = learn(loop, hparams, state)
+  if loop.config.stop_at_success:
+    return hold_after_success(state, new_state, metrics)
+  return new_state, metrics
+
+
+def loop_init(loop: Loop, key, hparams: HParams) -> TrainState:
+  """A run's state before iteration 0, with the keeping options' carries."""
+  state = initial_state(loop.learner, key, hparams, loop.buffer_capacity, loop.env.spec.obs_size)
+  if loop.config.keep_best:
+    state = state._replace(best=initial_best(loop.learner, state.learner_state))
+  if loop.config.stop_at_success:
+    shapes = jax.eval_shape(lambda s: learn(loop, hparams, s)[1], state)
+    zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+    state = state._replace(held=Held(stopped=jnp.zeros((), bool), metrics=zeros))
+  return state
+
+
+def loop_run(loop: Loop, state: TrainState, hparams: HParams, num_iterations: int):
+  """Runs `num_iterations` (a static int) more iterations; metrics are [num_iterations].
+
+  Raises ValueError when the state's iteration is concrete and the run would pass the
+  T iterations whose samples the buffer was sized for (their rows would overwrite the
+  last ones)."""
+  validate_hparams(hparams)
+  check_positive_int("num_iterations", num_iterations)
+  if not isinstance(state.iteration, jax.core.Tracer):
+    done = int(np.max(np.asarray(state.iteration)))
+    if done + num_iterations > loop.config.iterations:
+      raise ValueError(f"num_iterations={num_iterations} after {done} iterations passes the "
+                       f"{loop.config.iterations} iterations this trainer's buffer holds (TrainConfig.iterations)")
+  return jax.lax.scan(lambda s, x: loop_iteration(loop, hparams, s, x), state, None, length=num_iterations)
+
+
+def loop_train(loop: Loop, key, hparams: HParams):
+  """A whole run: T iterations. Returns (final TrainState, metrics dict of [T] arrays)."""
+  return loop_run(loop, loop_init(loop, key, hparams), hparams, loop.config.iterations)
+
+
+def make_loop(env: Env, learner: Learner, config: TrainConfig, env_params: Any = None, *, eval_params: Any = None,
+              collect: Callable = collect_rollouts, evaluate: Callable = greedy_test,
+              add_to_buffer: Callable = buffer_add, buffer_capacity: int | None = None) -> Loop:
+  """The `Loop` of one environment, learner and static config, with the default hooks
+  unless others are given."""
   if not isinstance(config, TrainConfig):
     raise TypeError(f"config must be a TrainConfig, got {type(config).__name__}")
-  spec = env.spec
   params = env.default_params() if env_params is None else env_params
-  num_rollouts, num_steps = config.rollouts, config.steps
-
-  def collect(learner_state, hparams, key, uniform):
-    def logits_fn(obs):
-      return exploration_logits(learner.preferences(learner_state, hparams, obs), hparams, uniform)
-
-    keys = jax.random.split(key, num_rollouts)
-    traj, _ = jax.vmap(lambda k: rollout(env, params, logits_fn, k, num_steps, greedy=False))(keys)
-    return jax.tree.map(lambda x: x.reshape((num_rollouts * num_steps,) + x.shape[2:]), traj)
-
-  def test(learner_state, hparams, key):
-    logits_fn = lambda obs: learner.preferences(learner_state, hparams, obs)  # noqa: E731
-    traj, _ = rollout(env, params, logits_fn, key, num_steps, greedy=True)
-    return test_score(traj.reward, spec.test_metric), traj
-
-  def learn(hparams, state: TrainState):
-    """One iteration of the loop (module docstring, 1–4) and the best-policy update."""
-    key, key_collect, key_test = jax.random.split(state.key, 3)
-    uniform = jnp.logical_and(config.random_first_iteration, state.iteration == 0)
-    batch = collect(state.learner_state, hparams, key_collect, uniform)
-    buffer = buffer_add(state.buffer, batch)
-    learner_state, fit_metrics = learner.fit(state.learner_state, buffer, batch, hparams)
-    test_reward, _ = test(learner_state, hparams, key_test)
-    metrics = iteration_metrics(fit_metrics, test_reward, batch, spec, state.iteration)
-    best = state.best
-    if config.keep_best:
-      best, metrics = update_best(learner, best, learner_state, metrics, spec.success_threshold)
-    return state._replace(learner_state=learner_state, buffer=buffer, key=key, iteration=state.iteration + 1,
-                          best=best), metrics
-
-  def iteration(hparams, state: TrainState, _):
-    new_state, metrics = learn(hparams, state)
-    if config.stop_at_success:
-      return hold_after_success(state, new_state, metrics)
-    return new_state, metrics
-
-  def init(key, hparams: HParams) -> TrainState:
-    state = initial_state(learner, key, hparams, config.buffer_capacity, spec.obs_size)
-    if config.keep_best:
-      state = state._replace(best=initial_best(learner, state.learner_state))
-    if config.stop_at_success:
-      shapes = jax.eval_shape(lambda s: learn(hparams, s)[1], state)
-      zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
-      state = state._replace(held=Held(stopped=jnp.zeros((), bool), metrics=zeros))
-    return state
-
-  def run(state: TrainState, hparams: HParams, num_iterations: int):
-    """Runs `num_iterations` (a static int) more iterations; metrics are [num_iterations].
-
-    Raises ValueError when the state's iteration is concrete and the run would pass the
-    T iterations whose samples the buffer was sized for (their rows would overwrite the
-    last ones)."""
-    validate_hparams(hparams)
-    check_positive_int("num_iterations", num_iterations)
-    if not isinstance(state.iteration, jax.core.Tracer):
-      done = int(np.max(np.asarray(state.iteration)))
-      if done + num_iterations > config.iterations:
-        raise ValueError(f"num_iterations={num_iterations} after {done} iterations passes the "
-                         f"{config.iterations} iterations this trainer's buffer holds (TrainConfig.iterations)")
-    return jax.lax.scan(lambda s, x: iteration(hparams, s, x), state, None, length=num_iterations)
-
-  def train(key, hparams: HParams):
-    """A whole run: T iterations. Returns (final TrainState, metrics dict of [T] arrays)."""
-    return run(init(key, hparams), hparams, config.iterations)
-
-  return Trainer(init=init, run=run, train=train, config=config)
+  return Loop(env=env, params=params, eval_params=params if eval_params is None else eval_params, learner=learner,
+              config=config, collect=collect, evaluate=evaluate, add_to_buffer=add_to_buffer,
+              buffer_capacity=config.buffer_capacity if buffer_capacity is None else buffer_capacity)
 
 
-def make_train(env: Env, learner: Learner, config: TrainConfig, env_params: Any = None):
+def trainer_of(loop: Loop, config: Any = None) -> Trainer:
+  """`init`, `run` and `train` of a `Loop` (`config`: what `Trainer.config` reports,
+  default the loop's `TrainConfig`)."""
+  return Trainer(init=functools.partial(loop_init, loop), run=functools.partial(loop_run, loop),
+                 train=functools.partial(loop_train, loop), config=loop.config if config is None else config)
+
+
+def make_trainer(env: Env, learner: Learner, config: TrainConfig, env_params: Any = None, **hooks) -> Trainer:
+  """Builds `init`, `run` and `train` for one environment, learner and static config;
+  keyword `hooks` are `make_loop`'s (``eval_params``, ``collect``, ``evaluate``,
+  ``add_to_buffer``, ``buffer_capacity``)."""
+  return trainer_of(make_loop(env, learner, config, env_params, **hooks))
+
+
+def make_train(env: Env, learner: Learner, config: TrainConfig, env_params: Any = None, **hooks):
   """`train(key, hparams) -> (TrainState, metrics)` for one env, learner and config."""
-  return make_trainer(env, learner, config, env_params).train
+  return make_trainer(env, learner, config, env_params, **hooks).train

@@ -10,7 +10,7 @@ al. (2012) ran it, with a generative model instead of rollouts. One iteration k:
      (``"explore"``); one `env.step` gives (s_n, a_n, r_n, s'_n);
   3. `learner.fit` on the iteration's N samples only (Alg. 3, lines 4–13, sums over
      n = 1:N), or on all iterations' samples with ``reuse=True`` (Alg. 4's sample reuse);
-  4. the greedy test rollout of `dpp_jax.train` (same `rollout`, J = ``steps`` steps from
+  4. the greedy test rollout of `dpp_jax.train` (`greedy_test`, J = ``steps`` steps from
      `env.reset`) gives ``test_reward`` and ``success``.
 The metrics have the keys of `dpp_jax.train`: the learner's fit metrics, ``test_reward``,
 ``success``, ``explore_reward`` (the mean sampled reward), ``nan``, ``iteration``.
@@ -24,16 +24,16 @@ the caller's μ, e.g. uniform over the state box); env states must be valid inpu
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Literal, NamedTuple
+from typing import Any, Callable, Literal
 
 import jax
 import jax.numpy as jnp
 
 from dpp_jax.buffer import Buffer, Transitions, buffer_add
 from dpp_jax.env import Env
-from dpp_jax.hparams import HParams, check_positive_int, validate_hparams
+from dpp_jax.hparams import HParams, check_positive_int
 from dpp_jax.learners.base import Learner
-from dpp_jax.train import Trainer, initial_state, iteration_metrics, rollout
+from dpp_jax.train import TrainConfig, Trainer, TrainState, make_loop, trainer_of
 
 StateSampler = Callable[[Any, jax.Array], Any]
 
@@ -68,69 +68,54 @@ class SampledConfig:
     return self.iterations * self.samples if self.reuse else self.samples
 
 
-class SampledState(NamedTuple):
-  """Everything a run carries from one iteration to the next."""
+SampledState = TrainState  # the loop's state (kept under this name for existing code)
 
-  learner_state: Any
-  buffer: Buffer
-  key: jax.Array
-  iteration: jax.Array  # int32 [], iterations done
+
+def sample_transitions(env: Env, params, learner: Learner, config: SampledConfig, state_sampler: StateSampler,
+                       learner_state, hparams: HParams, key) -> Transitions:
+  """Steps 1–2: N states from μ and one action and step each (module docstring)."""
+  n, spec = config.samples, env.spec
+  key_states, key_actions = jax.random.split(key)
+  states = jax.vmap(state_sampler, in_axes=(None, 0))(params, jax.random.split(key_states, n))
+  obs = jax.vmap(env.observe, in_axes=(None, 0))(params, states)
+  if config.actions == "uniform":
+    action = jax.random.randint(key_actions, (n,), 0, spec.num_actions, dtype=jnp.int32)
+  else:
+    psi = jax.vmap(lambda o: learner.preferences(learner_state, hparams, o))(obs)
+    action = jax.random.categorical(key_actions, hparams.eta_explore * psi).astype(jnp.int32)
+  next_states, reward = jax.vmap(env.step, in_axes=(None, 0, 0))(params, states, action)
+  next_obs = jax.vmap(env.observe, in_axes=(None, 0))(params, next_states)
+  return Transitions(obs, action, reward.astype(obs.dtype), next_obs)
+
+
+def replace_buffer(buffer: Buffer, batch: Transitions) -> Buffer:
+  """Alg. 3 without reuse: the buffer holds the iteration's samples only."""
+  del buffer
+  return Buffer(data=batch, size=jnp.int32(batch.action.shape[0]))
 
 
 def make_sampled_trainer(env: Env, learner: Learner, config: SampledConfig, state_sampler: StateSampler,
                          env_params: Any = None) -> Trainer:
-  """`init`, `run(state, hparams, num_iterations)` and `train` for Algorithm 3."""
+  """`init`, `run(state, hparams, num_iterations)` and `train` for Algorithm 3: the loop
+  of `dpp_jax.train` with `sample_transitions` as its collect hook."""
   if not isinstance(config, SampledConfig):
     raise TypeError(f"config must be a SampledConfig, got {type(config).__name__}")
   if learner.name == "lspe" and getattr(learner.config, "solver", None) == "dual" and not config.reuse:
     raise ValueError("dual LSPE needs reuse=True: its θ_k lives on the earlier samples")
-  spec = env.spec
+  if not config.reuse and getattr(learner.config, "gram", None) == "incremental":
+    # The incremental Gram adds each new batch to the old sums: it assumes the buffer grows.
+    raise ValueError("reuse=False replaces the buffer every iteration: build the kernel learner with gram='full'")
   params = env.default_params() if env_params is None else env_params
-  n = config.samples
 
-  def sample(learner_state, hparams, key):
-    key_states, key_actions = jax.random.split(key)
-    states = jax.vmap(state_sampler, in_axes=(None, 0))(params, jax.random.split(key_states, n))
-    obs = jax.vmap(env.observe, in_axes=(None, 0))(params, states)
-    if config.actions == "uniform":
-      action = jax.random.randint(key_actions, (n,), 0, spec.num_actions, dtype=jnp.int32)
-    else:
-      psi = jax.vmap(lambda o: learner.preferences(learner_state, hparams, o))(obs)
-      action = jax.random.categorical(key_actions, hparams.eta_explore * psi).astype(jnp.int32)
-    next_states, reward = jax.vmap(env.step, in_axes=(None, 0, 0))(params, states, action)
-    next_obs = jax.vmap(env.observe, in_axes=(None, 0))(params, next_states)
-    return Transitions(obs, action, reward.astype(obs.dtype), next_obs)
+  def collect(loop, learner_state, hparams, key, iteration):
+    del loop, iteration
+    return sample_transitions(env, params, learner, config, state_sampler, learner_state, hparams, key)
 
-  def test(learner_state, hparams, key):
-    logits_fn = lambda obs: learner.preferences(learner_state, hparams, obs)  # noqa: E731
-    traj, _ = rollout(env, params, logits_fn, key, config.steps, greedy=True)
-    return traj.reward[-1] if spec.test_metric == "last" else jnp.sum(traj.reward)
-
-  def iteration(hparams, state: SampledState, _):
-    key, key_sample, key_test = jax.random.split(state.key, 3)
-    batch = sample(state.learner_state, hparams, key_sample)
-    if config.reuse:
-      buffer = buffer_add(state.buffer, batch)
-    else:
-      buffer = Buffer(data=batch, size=jnp.int32(n))
-    learner_state, fit_metrics = learner.fit(state.learner_state, buffer, batch, hparams)
-    test_reward = test(learner_state, hparams, key_test)
-    metrics = iteration_metrics(fit_metrics, test_reward, batch, spec, state.iteration)
-    return SampledState(learner_state, buffer, key, state.iteration + 1), metrics
-
-  def init(key, hparams: HParams) -> SampledState:
-    return initial_state(learner, key, hparams, config.buffer_capacity, spec.obs_size, SampledState)
-
-  def run(state: SampledState, hparams: HParams, num_iterations: int):
-    """Runs `num_iterations` (a static int) more iterations; metrics are [num_iterations]."""
-    validate_hparams(hparams)
-    return jax.lax.scan(lambda s, x: iteration(hparams, s, x), state, None, length=num_iterations)
-
-  def train(key, hparams: HParams):
-    """A whole run: K iterations. Returns (final SampledState, metrics dict of [K] arrays)."""
-    return run(init(key, hparams), hparams, config.iterations)
-
-  return Trainer(init=init, run=run, train=train, config=config)
+  loop_config = TrainConfig(iterations=config.iterations, rollouts=1, steps=config.steps, random_first_iteration=False)
+  loop = make_loop(env, learner, loop_config, params, collect=collect,
+                   add_to_buffer=buffer_add if config.reuse else replace_buffer,
+                   buffer_capacity=config.buffer_capacity)
+  return trainer_of(loop, config)
 
 
 def make_sampled_train(env: Env, learner: Learner, config: SampledConfig, state_sampler: StateSampler,

@@ -634,7 +634,7 @@ def parse_args(argv=None):
   p.add_argument("--variants", default="touch,notouch", help="comma list of touch, notouch")
   p.add_argument("--tsne-points", type=int, default=None, help="states in the t-SNE map (2000; 0 skips it)")
   p.add_argument("--seed-offset", type=int, default=0, help="seeds are seed_offset + range(reps)")
-  p.add_argument("--preset", default="thesis", choices=["thesis", "default"],
+  p.add_argument("--preset", default="thesis-literal", choices=["thesis-literal", "thesis", "default"],
                  help="base settings (dpp_jax.presets, the n >= 20 row); the flags below override them")
   p.add_argument("--prior", default=None, choices=["zero", "mean"], help="KDPP prior (thesis preset: zero)")
   p.add_argument("--eta", type=float, default=None, help="η (thesis 0.01)")

@@ -115,7 +115,7 @@ def print_rows(rows: list[dict]) -> None:
 def parse_args(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--grid", action="append", default=[], help="name=v1,v2 or name1,name2=v1,v2 (repeatable)")
-  p.add_argument("--base", dest="preset", default="default", choices=["thesis", "default"],
+  p.add_argument("--base", dest="preset", default="default", choices=["thesis-literal", "thesis", "default"],
                  help="preset for the other settings")
   p.add_argument("--prior", default=None, choices=["zero", "mean"], help="override the preset's prior")
   p.add_argument("--seeds", type=int, default=2)

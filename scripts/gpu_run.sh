@@ -65,6 +65,12 @@ for s in "$@"; do
                  --eta-explore 10 --state-bandwidth 2 --reps "${CAP_REPS:-5}" --out /tmp/res/cap_tuned ;;
     deep) stage deep 400 python3 scripts/deep_dpp_study.py compare --dofs "${DEEP_DOFS:-5,10,20,40}" \
             --seeds "${DEEP_SEEDS:-10-29}" --out /tmp/res/deep ;;  # docs/deep_dpp.md; needs optax (a wheel in .whl)
+    reading_kdpp) stage reading_kdpp 560 python3 scripts/reading_study.py --algos kdpp --dofs 2,5,10,20,40 \
+                    --angles absolute --regularizer sigma2 --prior zero --action-bandwidth 1,11.43 --seeds 100 \
+                    --seed-offset 100 --json /tmp/res/reading_kdpp.jsonl ;;
+    reading_baselines) stage reading_baselines 560 python3 scripts/reading_study.py --algos klspi,klspe \
+                    --dofs "${READING_DOFS:-2,5,10,20}" --angles absolute --regularizer sigma2 --prior zero \
+                    --action-bandwidth 11.43 --seeds 100 --seed-offset 100 --json /tmp/res/reading_baselines.jsonl ;;
     eaip) stage eaip 120 python3 scripts/bench_eaip.py --queries 1000 --baseline-queries 100 ;;  # dtw-python row only if its wheel is carried
     render) MUJOCO_GL=egl stage render 40 python3 scripts/render_hand.py --gl egl --task finger \
               --checkpoint /tmp/ckpt/finger --out /tmp/res/render ;;

@@ -23,6 +23,7 @@ import argparse
 import dataclasses
 import itertools
 import json
+import os
 import sys
 import time
 
@@ -31,6 +32,7 @@ from dpp_jax._xla_flags import apply_cpu_xla_flags
 apply_cpu_xla_flags()
 
 import jax  # noqa: E402
+import numpy as np  # noqa: E402
 
 import envs_mjx  # noqa: E402
 from dpp_jax.cli import HPARAM_FLAGS, _float_list  # noqa: E402
@@ -56,6 +58,7 @@ def main(argv=None):
   p.add_argument("--seeds", type=int, default=10)
   p.add_argument("--seed-offset", type=int, default=0)
   p.add_argument("--json", required=True, help="append one JSON line per grid point to this file")
+  p.add_argument("--save-metrics", help="directory: the per-iteration metrics of each static combination as .npz")
   for flag, field in HPARAM_FLAGS.items():
     p.add_argument(f"--{flag}", type=_float_list, default=None, help=f"{field} (comma list: vmapped grid)")
   args = p.parse_args(argv)
@@ -83,6 +86,11 @@ def main(argv=None):
                   seed_offset=args.seed_offset, iterations=cfg.iterations, rollouts=cfg.rollouts,
                   stop_at_success=cfg.stop_at_success, seconds=round(seconds, 1), device=device_name(), **options)
     rows = [dict(static, **row) for row in summarise_grid(metrics, sweep)]
+    if args.save_metrics:
+      os.makedirs(args.save_metrics, exist_ok=True)
+      name = f"{algo}_{dof}_{angles}_{regularizer}_{options['prior']}_s{args.seed_offset}.npz"
+      np.savez_compressed(os.path.join(args.save_metrics, name), seeds=np.asarray(sweep.seeds),
+                          grid=json.dumps(sweep.grid), **{k: np.asarray(v) for k, v in metrics.items()})
     with open(args.json, "a") as f:
       for row in rows:
         f.write(json.dumps(row) + "\n")

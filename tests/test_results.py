@@ -40,3 +40,17 @@ def test_plot_band_panels_writes_a_png(tmp_path):
 
 def test_device_name_names_the_platform():
   assert device_name().split(":")[0] in ("cpu", "gpu", "cuda", "tpu")
+
+
+def test_retention_diagnostics_by_hand():
+  from dpp_jax.results import retention_diagnostics
+
+  success = np.array([[0, 1, 1, 0, 0], [0, 0, 0, 0, 0], [1, 0, 1, 1, 1]], bool)
+  reward = np.array([[-9, -.5, -.5, -3, -40], [-9] * 5, [-.1, -2, -.2, -.3, -.4]], float)
+  added = np.array([[5, 4, 0, 3, 3], [1] * 5, [2, 1, 0, 0, 0]], float)
+  d = retention_diagnostics(dict(success=success, test_reward=reward, dictionary_added=added))
+  # After the first successes: run 0 has iterations 2-4 (kept 1 of 3), run 2 iterations 1-4 (kept 3 of 4).
+  assert d["after_iterations"] == 7 and d["retention"] == 4 / 7
+  # Lost: (0,3) r=-3 near, (0,4) r=-40 gross, (2,1) r=-2 near.
+  assert d["lost_near_miss_share"] == 2 / 3 and d["lost_reward_median"] == -3
+  assert d["added_when_lost"] == (3 + 3 + 1) / 3 and d["added_when_kept"] == 0

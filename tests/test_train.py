@@ -101,3 +101,15 @@ def test_invalid_hparams_raise_before_tracing():
     kdpp(LineWorld().spec, capacity=0)
   with pytest.raises(ValueError, match="iterations"):
     TrainConfig(iterations=0)
+
+
+def test_invalid_hparams_under_jit_are_flagged_in_the_metrics():
+  from dpp_jax.hparams import raise_for_violations
+
+  train = _train(cfg=TrainConfig(iterations=2, rollouts=2, steps=10))
+  _, m = jax.jit(train)(jax.random.PRNGKey(0), HP._replace(eta=-1.0, gamma=1.5).as_arrays())
+  with pytest.raises(ValueError, match="eta") as err:
+    raise_for_violations(m)
+  assert "gamma" in str(err.value)
+  _, ok = jax.jit(train)(jax.random.PRNGKey(0), HP.as_arrays())
+  raise_for_violations(ok)  # a valid run passes

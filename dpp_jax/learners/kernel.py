@@ -73,18 +73,18 @@ From the thesis's text to the code, and what was a choice:
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dpp_jax import operators
+from dpp_jax import kernels, operators
 from dpp_jax.buffer import Buffer, Transitions
 from dpp_jax.dictionary import KernelDictionary, dictionary_center, dictionary_init, dictionary_insert
 from dpp_jax.env import EnvSpec
 from dpp_jax.hparams import HParams, check_positive_int
-from dpp_jax.kernels import gaussian_kernel_matrix
 from dpp_jax.learners.base import Learner
 from dpp_jax.solvers import HIGHEST, Solution, masked_solve
 
@@ -193,9 +193,369 @@ def make_config(config: KernelConfig | None, overrides: dict) -> KernelConfig:
   return dataclasses.replace(config, **overrides) if overrides else config
 
 
-def kernel_learner(spec: EnvSpec, config: KernelConfig, *, target: Target, update: Update,
-                   name: str) -> Learner:
-  """Builds a kernel learner: one cell of the Table 5.1 2×2 (module docstring).
+@dataclasses.dataclass(frozen=True)
+class KernelSpec:
+  """Everything static a kernel learner's functions need: the environment's sizes, its
+  observation scale and action table, the configuration and the Table 5.1 cell.
+
+  Attributes:
+    obs_size: d_s.
+    action_dim: d_a, the width of an action's encoding.
+    obs_scale: [d_s] tuple; the kernel sees s / obs_scale.
+    action_table: [A][d_a] tuple of tuples, the encoding of every action.
+    config: the `KernelConfig`.
+    target: ``"dpp"`` or ``"greedy"``.
+    update: ``"one_shot"`` or ``"iterative"``.
+  """
+
+  obs_size: int
+  action_dim: int
+  obs_scale: tuple
+  action_table: tuple
+  config: KernelConfig
+  target: Target
+  update: Update
+
+  @property
+  def capacity(self) -> int:
+    return self.config.capacity
+
+  @property
+  def num_actions(self) -> int:
+    return len(self.action_table)
+
+  @property
+  def lstd(self) -> bool:
+    """KLSPI's cell: the fixed point of LSTD-Q instead of a regression."""
+    return self.target == "greedy" and self.update == "one_shot"
+
+  @property
+  def incremental(self) -> bool:
+    return self.config.gram == "incremental"
+
+
+def kernel_spec(spec: EnvSpec, config: KernelConfig, target: Target, update: Update) -> KernelSpec:
+  """The `KernelSpec` of an environment spec, configuration and Table 5.1 cell."""
+  if target not in TARGETS:
+    raise ValueError(f"target must be 'dpp' or 'greedy', got {target!r}")
+  if update not in UPDATES:
+    raise ValueError(f"update must be 'one_shot' or 'iterative', got {update!r}")
+  if not isinstance(config, KernelConfig):
+    raise TypeError(f"config must be a KernelConfig, got {type(config).__name__}")
+  table = np.asarray(spec.action_table, np.float64)
+  return KernelSpec(obs_size=spec.obs_size, action_dim=spec.action_dim,
+                    obs_scale=tuple(np.asarray(spec.obs_scale, np.float64).tolist()),
+                    action_table=tuple(map(tuple, table.tolist())), config=config, target=target, update=update)
+
+
+def _dtype():
+  return jnp.result_type(float)
+
+
+# Kernel rows and the factorised Ψ (eqs. 5.3, 3.18) ------------------------------------
+
+
+def bandwidths(ks: KernelSpec, hp: HParams):
+  """(ρ_s [d_s], ρ_a [d_a]) from the hyperparameters (scalars broadcast)."""
+  rho_s = jnp.broadcast_to(jnp.asarray(hp.state_bandwidth, _dtype()), (ks.obs_size,))
+  rho_a = jnp.broadcast_to(jnp.asarray(hp.action_bandwidth, _dtype()), (ks.action_dim,))
+  return rho_s, rho_a
+
+
+def action_table(ks: KernelSpec) -> jax.Array:
+  """[A, d_a] the action encodings."""
+  return jnp.asarray(np.asarray(ks.action_table), _dtype())
+
+
+def scaled_states(ks: KernelSpec, obs):
+  """[N, d_s] observations in kernel units, s / obs_scale."""
+  return obs / jnp.asarray(np.asarray(ks.obs_scale), obs.dtype)[None, :]
+
+
+def action_kernel(ks: KernelSpec, dictionary: KernelDictionary, rho_a):
+  """[C, A] k_a(ã_c, a) for every dictionary entry and action (0 on unused slots)."""
+  return kernels.action_kernel_table(dictionary.points[:, ks.obs_size:], action_table(ks), rho_a,
+                                     mask=dictionary.mask)
+
+
+def state_kernel(ks: KernelSpec, dictionary: KernelDictionary, obs, rho_s):
+  """[N, C] k_s(s_n, s̃_c) for a batch of observations (0 on unused slots), centred on
+  the dictionary's centroid (the float32 cancellation argument of `dpp_jax.kernels`)."""
+  center = dictionary_center(dictionary)[: ks.obs_size]
+  return kernels.state_kernel_rows(scaled_states(ks, obs), dictionary.points[:, : ks.obs_size], rho_s,
+                                   mask=dictionary.mask, center=center)
+
+
+def all_values(state: KernelState, k_s):
+  """[N, A] f(s_n, a) for every action from [N, C] k_s (one matmul with the cached α·k_a)."""
+  return kernels.preferences_from_rows(k_s, state.action_weights, state.offset)
+
+
+def all_preferences(ks: KernelSpec, state: KernelState, obs, rho_s):
+  """[N, A] Ψ(s_n, a) ("dpp") or Q(s_n, a) ("greedy") for every action."""
+  return all_values(state, state_kernel(ks, state.dictionary, obs, rho_s))
+
+
+def value(ks: KernelSpec, f_all, eta):
+  """[N] V(s_n): L_ηΨ (eq. 3.11) for "dpp", max_a Q for "greedy" (eq. 5.10)."""
+  if ks.target == "dpp":
+    return jax.vmap(operators.scaled_log_sum_exp, in_axes=(0, None))(f_all, eta)
+  return jnp.max(f_all, axis=1)
+
+
+def one_step_targets(ks: KernelSpec, f_tm1, action, reward, f_t, hp: HParams):
+  """[B] y_n: OΨ_k(s_n, a_n) (eq. 3.17, Alg. 4 line 12) or r_n + γ max_a Q_k(s'_n, a)."""
+  if ks.target == "dpp":
+    return jax.vmap(operators.dpp_target, in_axes=(0, 0, 0, None, 0, None))(f_tm1, action, reward, hp.gamma, f_t,
+                                                                            hp.eta)
+  return reward + hp.gamma * jnp.max(f_t, axis=1)
+
+
+# The learner's functions ----------------------------------------------------------------
+
+
+def init(ks: KernelSpec, key, hparams: HParams) -> KernelState:
+  """An empty dictionary and α = 0 (Alg. 6 line 1)."""
+  del key, hparams
+  c = ks.capacity
+  return KernelState(
+    dictionary=dictionary_init(c, ks.obs_size + ks.action_dim, _dtype()),
+    alpha=jnp.zeros((c,), _dtype()),
+    offset=jnp.zeros((), _dtype()),
+    action_weights=jnp.zeros((c, ks.num_actions), _dtype()),
+    gram=jnp.zeros((c, c), _dtype()),
+    feature_sum=jnp.zeros((c,), _dtype()),
+  )
+
+
+def preferences(ks: KernelSpec, state: KernelState, hparams: HParams, obs):
+  """[A] Ψ(s, ·) or Q(s, ·) of one observation."""
+  rho_s, _ = bandwidths(ks, hparams)
+  return all_preferences(ks, state, obs[None], rho_s)[0]
+
+
+def grow(ks: KernelSpec, state: KernelState, batch: Transitions, hp: HParams):
+  """Step 1: the dictionary grown by ALD (§5.1.3, eq. 5.8) from the new samples
+  x* = [s*/obs_scale, enc(a*)]. New entries start with α = 0 (§5.1.4), so f_k is unchanged.
+
+  Returns:
+    (the state on the grown dictionary, k_a [C, A] on it, the number of entries added).
+  """
+  rho_s, rho_a = bandwidths(ks, hp)
+  candidates = jnp.concatenate([scaled_states(ks, batch.obs), action_table(ks)[batch.action]], axis=1)
+  dictionary, num_added = dictionary_insert(state.dictionary, candidates, jnp.ones(batch.action.shape, bool), hp.tol,
+                                            jnp.concatenate([rho_s, rho_a]))
+  k_a = action_kernel(ks, dictionary, rho_a)
+  grown = state._replace(dictionary=dictionary, action_weights=state.alpha[:, None] * k_a)
+  return grown, k_a, num_added
+
+
+def buffer_rows(buffer: Buffer, i, chunk: int):
+  """Rows [i·chunk, (i+1)·chunk) of the buffer's samples."""
+  return jax.tree.map(lambda x: jax.lax.dynamic_slice_in_dim(x, i * chunk, chunk, 0), buffer.data)
+
+
+def _empty_sums(ks: KernelSpec) -> _Sums:
+  def zeros(shape, needed):
+    return jnp.zeros(shape if needed else (1,) * len(shape), _dtype())
+
+  c, scalar = ks.capacity, jnp.zeros((), _dtype())
+  return _Sums(gram=zeros((c, c), not ks.incremental), cross=zeros((c, c), ks.lstd),
+               phi_y=zeros((c,), not ks.lstd), phi_r=zeros((c,), ks.lstd), phi_sum=zeros((c,), not ks.incremental),
+               y_sum=scalar, y_sq=scalar, y_min=jnp.full((), jnp.inf, _dtype()), count=scalar)
+
+
+def accumulate_chunk(ks: KernelSpec, grown: KernelState, k_a, rows: Transitions, valid, rho_s, hp: HParams,
+                     sums: _Sums) -> _Sums:
+  """The sums of steps 2–3 over one chunk of reused samples (`valid` [B] 0/1 weights):
+  the targets y of the previous iterate, Φᵀy (regression) or Φᵀr and ΦᵀΦ'_π (LSTD-Q),
+  ΦᵀΦ and Φᵀ1 when the Gram is recomputed, and the statistics of y."""
+  dictionary = grown.dictionary
+  ks_tm1 = state_kernel(ks, dictionary, rows.obs, rho_s)
+  ks_t = state_kernel(ks, dictionary, rows.next_obs, rho_s)
+  f_t = all_values(grown, ks_t)  # [B, A]
+  y = one_step_targets(ks, all_values(grown, ks_tm1), rows.action, rows.reward, f_t, hp)
+  phi = ks_tm1 * k_a[:, rows.action].T  # [B, C] φ(x_n) = k_s(s_n, D_s)·k_a(a_n, D_a)
+  phi_w = phi * valid[:, None]
+  if ks.lstd:
+    greedy = jnp.argmax(f_t, axis=1)  # π_k(s'_n), ties to the lowest index
+    phi_next = ks_t * k_a[:, greedy].T
+    sums = sums._replace(cross=sums.cross + jnp.matmul(phi_w.T, phi_next, precision=HIGHEST),
+                         phi_r=sums.phi_r + jnp.matmul(phi_w.T, rows.reward, precision=HIGHEST))
+  else:
+    sums = sums._replace(phi_y=sums.phi_y + jnp.matmul(phi_w.T, y, precision=HIGHEST))
+  if not ks.incremental:
+    sums = sums._replace(gram=sums.gram + jnp.matmul(phi_w.T, phi, precision=HIGHEST),
+                         phi_sum=sums.phi_sum + jnp.sum(phi_w, axis=0))
+  y_valid = jnp.where(valid > 0, y, 0.0)  # statistics over valid targets only
+  return sums._replace(y_sum=sums.y_sum + jnp.sum(y_valid), y_sq=sums.y_sq + jnp.sum(y_valid**2),
+                       y_min=jnp.minimum(sums.y_min, jnp.min(jnp.where(valid > 0, y, jnp.inf))),
+                       count=sums.count + jnp.sum(valid))
+
+
+def accumulate(ks: KernelSpec, grown: KernelState, k_a, buffer: Buffer, chunk: int, hp: HParams) -> _Sums:
+  """`accumulate_chunk` over the buffer in chunks of one iteration's size (only the
+  filled chunks run: a dynamic trip count)."""
+  rho_s, _ = bandwidths(ks, hp)
+
+  def body(i, sums):
+    row_index = i * chunk + jnp.arange(chunk, dtype=jnp.int32)
+    valid = (row_index < buffer.size).astype(_dtype())
+    return accumulate_chunk(ks, grown, k_a, buffer_rows(buffer, i, chunk), valid, rho_s, hp, sums)
+
+  return jax.lax.fori_loop(0, (buffer.size + chunk - 1) // chunk, body, _empty_sums(ks))
+
+
+def features(ks: KernelSpec, dictionary: KernelDictionary, k_a, obs, action, rho_s):
+  """[N, C] φ(s_n, a_n) = k_s(s_n, D_s)·k_a(a_n, D_a) (0 on unused slots)."""
+  return state_kernel(ks, dictionary, obs, rho_s) * k_a[:, action].T
+
+
+def new_columns(ks: KernelSpec, dictionary: KernelDictionary, k_a, buffer: Buffer, old_rows, old_size, new_size,
+                width: int, chunk: int, rho_s):
+  """Σ over the earlier iterations' samples of φ_n φ_n[new]ᵀ and φ_n[new]: the Gram's new
+  columns, in windows of `width` new slots (outer loop) × chunks of rows (inner loop).
+
+  Returns:
+    ([C, C] with the new columns filled, [C] Σ φ_n on the new slots).
+  """
+  c = ks.capacity
+
+  def window(w, acc):
+    cols, sums = acc
+    idx = old_size + w * width + jnp.arange(width, dtype=jnp.int32)
+    in_range = (idx < new_size).astype(_dtype())
+    idx = jnp.minimum(idx, c - 1)
+
+    def rows_block(i, block_acc):
+      block, block_sum = block_acc
+      rows = buffer_rows(buffer, i, chunk)
+      old = ((i * chunk + jnp.arange(chunk, dtype=jnp.int32)) < old_rows).astype(_dtype())
+      phi = features(ks, dictionary, k_a, rows.obs, rows.action, rho_s) * old[:, None]
+      sub = phi[:, idx] * in_range[None, :]  # [B, W]
+      return block + jnp.matmul(phi.T, sub, precision=HIGHEST), block_sum + jnp.sum(sub, axis=0)
+
+    zero = (jnp.zeros((c, width), _dtype()), jnp.zeros((width,), _dtype()))
+    block, block_sum = jax.lax.fori_loop(0, (old_rows + chunk - 1) // chunk, rows_block, zero)
+    return cols.at[:, idx].add(block), sums.at[idx].add(block_sum)
+
+  zero = (jnp.zeros((c, c), _dtype()), jnp.zeros((c,), _dtype()))
+  return jax.lax.fori_loop(0, (new_size - old_size + width - 1) // width, window, zero)
+
+
+def incremental_gram(ks: KernelSpec, state: KernelState, grown: KernelState, k_a, buffer: Buffer,
+                     batch: Transitions, hp: HParams):
+  """ΦᵀΦ and Φᵀ1 over all reused samples from the previous iteration's, exactly.
+
+  A kernel value between two fixed points never changes: old samples × old slots are
+  kept, the new columns (old samples × new slots, `new_columns`) are mirrored into the new
+  rows, and the new samples are added against every slot. O(B·C² + N·C·n_new).
+  """
+  rho_s, _ = bandwidths(ks, hp)
+  dictionary = grown.dictionary
+  chunk = batch.action.shape[0]
+  old_size, new_size = state.dictionary.size, dictionary.size
+  cols, col_sums = new_columns(ks, dictionary, k_a, buffer, buffer.size - chunk, old_size, new_size,
+                               min(ks.config.gram_window, ks.capacity), chunk, rho_s)
+  slots = jnp.arange(ks.capacity, dtype=jnp.int32)
+  is_new = (slots >= old_size) & (slots < new_size)
+  gram = state.gram + cols
+  gram = jnp.where(is_new[:, None], gram.T, gram)
+  phi_batch = features(ks, dictionary, k_a, batch.obs, batch.action, rho_s)
+  gram = gram + jnp.matmul(phi_batch.T, phi_batch, precision=HIGHEST)
+  return gram, state.feature_sum + col_sums + jnp.sum(phi_batch, axis=0)
+
+
+def prior(ks: KernelSpec, sums: _Sums):
+  """The offset b: a statistic of the one-step targets (`KernelConfig.prior`)."""
+  if ks.config.prior == "zero":
+    return jnp.zeros((), _dtype())
+  if ks.config.prior == "mean":
+    return sums.y_sum / jnp.maximum(sums.count, 1.0)
+  return sums.y_min
+
+
+def regularizer(ks: KernelSpec, sums: _Sums, hp: HParams):
+  """λ: σ²·N (Alg. 4 line 13) or σ² (eqs. 5.1–5.3), `KernelConfig.regularizer`."""
+  return hp.sigma**2 * (sums.count if ks.config.regularizer == "sigma2_n" else 1.0)
+
+
+def solve(ks: KernelSpec, gram, phi_sum, sums: _Sums, offset, dictionary: KernelDictionary, hp: HParams) -> Solution:
+  """Step 3: α* of the regression or of LSTD-Q (module docstring), one masked solve with
+  P = I or K_DD (`KernelConfig.ridge`)."""
+  reg = regularizer(ks, sums, hp)
+  penalty = None
+  if ks.config.ridge == "sor":
+    penalty = jnp.matmul(dictionary.chol, dictionary.chol.T, precision=HIGHEST)
+  if ks.lstd:
+    rhs = sums.phi_r - (1 - hp.gamma) * offset * phi_sum
+    return masked_solve(gram - hp.gamma * sums.cross, rhs, dictionary.mask, reg, penalty=penalty, symmetric=False)
+  rhs = sums.phi_y - offset * phi_sum  # Φᵀ(y − b) = Φᵀy − b·Φᵀ1
+  return masked_solve(gram, rhs, dictionary.mask, reg, penalty=penalty)
+
+
+def update(ks: KernelSpec, state: KernelState, alpha, offset, hp: HParams):
+  """Step 4: one-shot (α_{k+1} = α*) or iterative (α_k + β(α* − α_k), b likewise);
+  `fit` applies the NaN guard to the result.
+
+  Returns:
+    (α_{k+1}, b_{k+1}).
+  """
+  if ks.update == "iterative":
+    alpha = state.alpha + hp.beta * (alpha - state.alpha)
+    offset = state.offset + hp.beta * (offset - state.offset)
+  return alpha, offset
+
+
+def bellman_error(ks: KernelSpec, new_state: KernelState, grown: KernelState, batch: Transitions, hp: HParams):
+  """Eq. 5.10 over the iteration's new samples: mean |V_{k+1}(s) − (r + γV_k(s'))|."""
+  rho_s, _ = bandwidths(ks, hp)
+  v_new = value(ks, all_preferences(ks, new_state, batch.obs, rho_s), hp.eta)
+  v_old_next = value(ks, all_preferences(ks, grown, batch.next_obs, rho_s), hp.eta)
+  return jnp.mean(jax.vmap(operators.bellman_error, in_axes=(0, 0, None, 0))(v_new, batch.reward, hp.gamma,
+                                                                              v_old_next))
+
+
+def fit(ks: KernelSpec, state: KernelState, buffer: Buffer, batch: Transitions, hparams: HParams):
+  """One iteration k of the module docstring: grow, targets, solve, update, metrics."""
+  grown, k_a, num_added = grow(ks, state, batch, hparams)
+  dictionary = grown.dictionary
+  sums = accumulate(ks, grown, k_a, buffer, batch.action.shape[0], hparams)
+  if ks.incremental:
+    gram, phi_sum = incremental_gram(ks, state, grown, k_a, buffer, batch, hparams)
+  else:
+    gram, phi_sum = sums.gram, sums.phi_sum
+  offset = prior(ks, sums)
+  solution = solve(ks, gram, phi_sum, sums, offset, dictionary, hparams)
+  alpha, offset = update(ks, state, solution.x, offset, hparams)
+  # NaN/overflow guard: keep the previous (finite) weights and raise the flag.
+  finite = jnp.all(jnp.isfinite(alpha)) & jnp.isfinite(offset) & jnp.all(jnp.isfinite(gram))
+  alpha = jnp.where(finite, alpha, state.alpha)
+  offset = jnp.where(finite, offset, state.offset)
+  new_state = KernelState(dictionary, alpha, offset, alpha[:, None] * k_a, gram, phi_sum)
+  y_mean = sums.y_sum / jnp.maximum(sums.count, 1.0)
+  metrics = {
+    "dictionary_size": dictionary.size,
+    "dictionary_full": dictionary.full,
+    "dictionary_added": num_added,
+    "bellman_error": bellman_error(ks, new_state, grown, batch, hparams),
+    "target_std": jnp.sqrt(jnp.maximum(sums.y_sq / jnp.maximum(sums.count, 1.0) - y_mean**2, 0.0)),
+    "solve_jitter": solution.jitter,
+    "nan": ~finite,
+  }
+  return new_state, metrics
+
+
+def policy_part(state: KernelState) -> KernelState:
+  """The part of a kernel learner's state that `preferences` reads: the dictionary's points
+  and mask, the cached α·k_a and the prior; the [C, C] Gram and factor become [1, 1]."""
+  one = jnp.zeros((1, 1), state.gram.dtype)
+  return state._replace(dictionary=state.dictionary._replace(chol=one), gram=one,
+                        feature_sum=jnp.zeros((1,), state.gram.dtype))
+
+
+def kernel_learner(spec: EnvSpec, config: KernelConfig, *, target: Target, update: Update, name: str) -> Learner:
+  """Binds the functions above to one cell of the Table 5.1 2×2 (module docstring).
 
   Args:
     spec: the environment's static spec (action table, observation scale).
@@ -208,276 +568,6 @@ def kernel_learner(spec: EnvSpec, config: KernelConfig, *, target: Target, updat
   Returns:
     A `Learner` whose state is a `KernelState`.
   """
-  if target not in TARGETS:
-    raise ValueError(f"target must be 'dpp' or 'greedy', got {target!r}")
-  if update not in UPDATES:
-    raise ValueError(f"update must be 'one_shot' or 'iterative', got {update!r}")
-  if not isinstance(config, KernelConfig):
-    raise TypeError(f"config must be a KernelConfig, got {type(config).__name__}")
-  d_s, d_a = spec.obs_size, spec.action_dim
-  capacity = config.capacity
-  obs_scale = np.asarray(spec.obs_scale)
-  table_np = np.asarray(spec.action_table)
-  lstd = target == "greedy" and update == "one_shot"
-  incremental = config.gram == "incremental"
-
-  def dtype():
-    return jnp.result_type(float)
-
-  def bandwidths(hp: HParams):
-    rho_s = jnp.broadcast_to(jnp.asarray(hp.state_bandwidth, dtype()), (d_s,))
-    rho_a = jnp.broadcast_to(jnp.asarray(hp.action_bandwidth, dtype()), (d_a,))
-    return rho_s, rho_a
-
-  def scaled(obs):
-    """[N, d_s] observations in kernel units."""
-    return obs / jnp.asarray(obs_scale, obs.dtype)[None, :]
-
-  def action_kernel(dictionary: KernelDictionary, rho_a):
-    """[C, A] k_a(a_c, a) for every dictionary entry and action (0 on unused slots)."""
-    table = jnp.asarray(table_np, dtype())
-    k = gaussian_kernel_matrix(dictionary.points[:, d_s:], table, rho_a)
-    return jnp.where(dictionary.mask[:, None], k, 0.0)
-
-  def state_kernel(dictionary: KernelDictionary, obs, rho_s):
-    """[N, C] k_s(s_n, s_c) for a batch of observations (0 on unused slots).
-
-    Distances are taken about the dictionary's centroid, which keeps the float32
-    cancellation in ‖x‖² + ‖y‖² − 2x·y small for states far from the origin.
-    """
-    center = dictionary_center(dictionary)[:d_s]
-    k = gaussian_kernel_matrix(scaled(obs), dictionary.points[:, :d_s], rho_s, center=center)
-    return jnp.where(dictionary.mask[None, :], k, 0.0)
-
-  def all_values(state: KernelState, k_s):
-    """[N, A] f(s_n, a) for all actions from [N, C] k_s (one matmul, DESIGN.md)."""
-    return jnp.matmul(k_s, state.action_weights, precision=HIGHEST) + state.offset
-
-  def all_preferences(state: KernelState, obs, rho_s):
-    """[N, A] Ψ(s_n, a) or Q(s_n, a) for all actions."""
-    return all_values(state, state_kernel(state.dictionary, obs, rho_s))
-
-  def value(f_all, eta):
-    """[N] V(s_n): L_ηΨ (eq. 3.11) for "dpp", max_a Q for "greedy" (eq. 5.10)."""
-    if target == "dpp":
-      return jax.vmap(operators.scaled_log_sum_exp, in_axes=(0, None))(f_all, eta)
-    return jnp.max(f_all, axis=1)
-
-  def one_step_targets(f_tm1, action, reward, f_t, hp: HParams):
-    """[B] y_n: OΨ_k (eq. 3.17) or r + γ max_a Q_k(s', a)."""
-    if target == "dpp":
-      return jax.vmap(operators.dpp_target, in_axes=(0, 0, 0, None, 0, None))(
-        f_tm1, action, reward, hp.gamma, f_t, hp.eta
-      )
-    return reward + hp.gamma * jnp.max(f_t, axis=1)
-
-  def init(key, hparams: HParams) -> KernelState:
-    del key, hparams  # an empty dictionary and α = 0 (Alg. 6 line 1).
-    dictionary = dictionary_init(capacity, d_s + d_a, dtype())
-    return KernelState(
-      dictionary=dictionary,
-      alpha=jnp.zeros((capacity,), dtype()),
-      offset=jnp.zeros((), dtype()),
-      action_weights=jnp.zeros((capacity, spec.num_actions), dtype()),
-      gram=jnp.zeros((capacity, capacity), dtype()),
-      feature_sum=jnp.zeros((capacity,), dtype()),
-    )
-
-  def preferences(state: KernelState, hparams: HParams, obs):
-    rho_s, _ = bandwidths(hparams)
-    return all_preferences(state, obs[None], rho_s)[0]
-
-  def grow(state: KernelState, batch: Transitions, hp: HParams):
-    """Step 1: the dictionary grown from the new samples (§5.1.3, eq. 5.8), the state
-    f_k on it (unchanged values), k_a on it and the number added."""
-    rho_s, rho_a = bandwidths(hp)
-    table = jnp.asarray(table_np, dtype())
-    candidates = jnp.concatenate([scaled(batch.obs), table[batch.action]], axis=1)
-    rho = jnp.concatenate([rho_s, rho_a])
-    dictionary, num_added = dictionary_insert(
-      state.dictionary, candidates, jnp.ones(batch.action.shape, bool), hp.tol, rho
-    )
-    k_a = action_kernel(dictionary, rho_a)  # [C, A], new dictionary
-    grown = state._replace(dictionary=dictionary, action_weights=state.alpha[:, None] * k_a)
-    return grown, k_a, num_added
-
-  def rows_of(buffer: Buffer, i, chunk):
-    return jax.tree.map(lambda x: jax.lax.dynamic_slice_in_dim(x, i * chunk, chunk, 0), buffer.data)
-
-  def accumulate(grown: KernelState, k_a, buffer: Buffer, chunk: int, hp: HParams) -> _Sums:
-    """Step 2 and the sums of step 3 over the buffer, in chunks of one iteration's size
-    (only the filled chunks run)."""
-    rho_s, _ = bandwidths(hp)
-    dictionary = grown.dictionary
-    num_chunks = (buffer.size + chunk - 1) // chunk
-
-    def body(i, sums: _Sums) -> _Sums:
-      rows = rows_of(buffer, i, chunk)
-      row_index = i * chunk + jnp.arange(chunk, dtype=jnp.int32)
-      valid = (row_index < buffer.size).astype(dtype())
-      ks_tm1 = state_kernel(dictionary, rows.obs, rho_s)
-      ks_t = state_kernel(dictionary, rows.next_obs, rho_s)
-      f_t = all_values(grown, ks_t)  # [B, A]
-      y = one_step_targets(all_values(grown, ks_tm1), rows.action, rows.reward, f_t, hp)
-      phi = ks_tm1 * k_a[:, rows.action].T  # [B, C] φ(x_n) = k_s(s_n, D_s)·k_a(a_n, D_a)
-      phi_w = phi * valid[:, None]
-      if lstd:
-        greedy = jnp.argmax(f_t, axis=1)  # π_k(s'_n), ties to the lowest index
-        phi_next = ks_t * k_a[:, greedy].T
-        sums = sums._replace(
-          cross=sums.cross + jnp.matmul(phi_w.T, phi_next, precision=HIGHEST),
-          phi_r=sums.phi_r + jnp.matmul(phi_w.T, rows.reward, precision=HIGHEST),
-        )
-      else:
-        sums = sums._replace(phi_y=sums.phi_y + jnp.matmul(phi_w.T, y, precision=HIGHEST))
-      if not incremental:
-        sums = sums._replace(
-          gram=sums.gram + jnp.matmul(phi_w.T, phi, precision=HIGHEST),
-          phi_sum=sums.phi_sum + jnp.sum(phi_w, axis=0),
-        )
-      # y statistics over valid targets only (for the prior and the spread).
-      y_valid = jnp.where(valid > 0, y, 0.0)
-      return sums._replace(
-        y_sum=sums.y_sum + jnp.sum(y_valid),
-        y_sq=sums.y_sq + jnp.sum(y_valid**2),
-        y_min=jnp.minimum(sums.y_min, jnp.min(jnp.where(valid > 0, y, jnp.inf))),
-        count=sums.count + jnp.sum(valid),
-      )
-
-    def zeros(shape, needed):
-      return jnp.zeros(shape if needed else (1,) * len(shape), dtype())
-
-    scalar = jnp.zeros((), dtype())
-    sums0 = _Sums(
-      gram=zeros((capacity, capacity), not incremental),
-      cross=zeros((capacity, capacity), lstd),
-      phi_y=zeros((capacity,), not lstd),
-      phi_r=zeros((capacity,), lstd),
-      phi_sum=zeros((capacity,), not incremental),
-      y_sum=scalar,
-      y_sq=scalar,
-      y_min=jnp.full((), jnp.inf, dtype()),
-      count=scalar,
-    )
-    return jax.lax.fori_loop(0, num_chunks, body, sums0)
-
-  def incremental_gram(state: KernelState, grown: KernelState, k_a, buffer: Buffer, batch: Transitions,
-                       hp: HParams):
-    """ΦᵀΦ and Φᵀ1 over all reused samples from the previous iteration's ones (exact).
-
-    Old samples × old slots are unchanged. New columns (old samples × new slots) are
-    gathered in windows of `width` new slots (outer loop) × chunks of old rows (inner
-    loop): one [C, W] block per window, scattered into the [C, C] result once; they are
-    mirrored into the new rows, and the new samples are added against every slot.
-    """
-    rho_s, _ = bandwidths(hp)
-    dictionary = grown.dictionary
-    chunk = batch.action.shape[0]
-    width = min(config.gram_window, capacity)
-    old_size, new_size = state.dictionary.size, dictionary.size
-    old_rows = buffer.size - chunk  # rows of earlier iterations
-    num_windows = (new_size - old_size + width - 1) // width
-    num_old_chunks = (old_rows + chunk - 1) // chunk
-
-    def features(rows_obs, rows_action):
-      return state_kernel(dictionary, rows_obs, rho_s) * k_a[:, rows_action].T
-
-    def window(w, acc):
-      cols, sums = acc
-      idx = old_size + w * width + jnp.arange(width, dtype=jnp.int32)
-      in_range = (idx < new_size).astype(dtype())
-      idx = jnp.minimum(idx, capacity - 1)
-
-      def rows_block(i, block_acc):
-        block, block_sum = block_acc
-        rows = rows_of(buffer, i, chunk)
-        old = ((i * chunk + jnp.arange(chunk, dtype=jnp.int32)) < old_rows).astype(dtype())
-        phi = features(rows.obs, rows.action) * old[:, None]
-        sub = phi[:, idx] * in_range[None, :]  # [B, W]
-        return block + jnp.matmul(phi.T, sub, precision=HIGHEST), block_sum + jnp.sum(sub, axis=0)
-
-      zero = (jnp.zeros((capacity, width), dtype()), jnp.zeros((width,), dtype()))
-      block, block_sum = jax.lax.fori_loop(0, num_old_chunks, rows_block, zero)
-      return cols.at[:, idx].add(block), sums.at[idx].add(block_sum)
-
-    zero = (jnp.zeros((capacity, capacity), dtype()), jnp.zeros((capacity,), dtype()))
-    cols, col_sums = jax.lax.fori_loop(0, num_windows, window, zero)
-    slots = jnp.arange(capacity, dtype=jnp.int32)
-    is_new = (slots >= old_size) & (slots < new_size)
-    gram = state.gram + cols
-    gram = jnp.where(is_new[:, None], gram.T, gram)
-    phi_batch = features(batch.obs, batch.action)
-    gram = gram + jnp.matmul(phi_batch.T, phi_batch, precision=HIGHEST)
-    phi_sum = state.feature_sum + col_sums + jnp.sum(phi_batch, axis=0)
-    return gram, phi_sum
-
-  def prior(sums: _Sums):
-    """The offset b: a statistic of the one-step targets (`KernelConfig.prior`)."""
-    y_mean = sums.y_sum / jnp.maximum(sums.count, 1.0)
-    return {"zero": jnp.zeros((), dtype()), "mean": y_mean, "min": sums.y_min}[config.prior]
-
-  def solve(gram, phi_sum, sums: _Sums, offset, dictionary: KernelDictionary, hp: HParams) -> Solution:
-    """Step 3: α* of the regression or of LSTD-Q (module docstring), one masked solve
-    with P = I or K_DD (`KernelConfig.ridge`)."""
-    reg = hp.sigma**2 * (sums.count if config.regularizer == "sigma2_n" else 1.0)
-    penalty = None
-    if config.ridge == "sor":
-      penalty = jnp.matmul(dictionary.chol, dictionary.chol.T, precision=HIGHEST)
-    if lstd:
-      rhs = sums.phi_r - (1 - hp.gamma) * offset * phi_sum
-      return masked_solve(gram - hp.gamma * sums.cross, rhs, dictionary.mask, reg, penalty=penalty, symmetric=False)
-    rhs = sums.phi_y - offset * phi_sum  # Φᵀ(y − b) = Φᵀy − b·Φᵀ1
-    return masked_solve(gram, rhs, dictionary.mask, reg, penalty=penalty)
-
-  def fit(state: KernelState, buffer: Buffer, batch: Transitions, hparams: HParams):
-    rho_s, _ = bandwidths(hparams)
-    grown, k_a, num_added = grow(state, batch, hparams)
-    dictionary = grown.dictionary
-    sums = accumulate(grown, k_a, buffer, batch.action.shape[0], hparams)
-    if incremental:
-      gram, phi_sum = incremental_gram(state, grown, k_a, buffer, batch, hparams)
-    else:
-      gram, phi_sum = sums.gram, sums.phi_sum
-    offset = prior(sums)
-    solution = solve(gram, phi_sum, sums, offset, dictionary, hparams)
-    alpha = solution.x
-
-    # Step 4: the update (α of new slots is 0 in `state.alpha`, §5.1.4).
-    if update == "iterative":
-      beta = hparams.beta
-      alpha = state.alpha + beta * (alpha - state.alpha)
-      offset = state.offset + beta * (offset - state.offset)
-
-    # NaN/overflow guard: keep the previous (finite) weights and raise the flag.
-    finite = jnp.all(jnp.isfinite(alpha)) & jnp.isfinite(offset) & jnp.all(jnp.isfinite(gram))
-    alpha = jnp.where(finite, alpha, state.alpha)
-    offset = jnp.where(finite, offset, state.offset)
-    new_state = KernelState(dictionary, alpha, offset, alpha[:, None] * k_a, gram, phi_sum)
-
-    # Bellman error over the iteration's samples (eq. 5.10).
-    v_new = value(all_preferences(new_state, batch.obs, rho_s), hparams.eta)
-    v_old_next = value(all_preferences(grown, batch.next_obs, rho_s), hparams.eta)
-    bellman = jnp.mean(
-      jax.vmap(operators.bellman_error, in_axes=(0, 0, None, 0))(v_new, batch.reward, hparams.gamma, v_old_next)
-    )
-    y_mean = sums.y_sum / jnp.maximum(sums.count, 1.0)
-    metrics = {
-      "dictionary_size": dictionary.size,
-      "dictionary_full": dictionary.full,
-      "dictionary_added": num_added,
-      "bellman_error": bellman,
-      "target_std": jnp.sqrt(jnp.maximum(sums.y_sq / jnp.maximum(sums.count, 1.0) - y_mean**2, 0.0)),
-      "solve_jitter": solution.jitter,
-      "nan": ~finite,
-    }
-    return new_state, metrics
-
-  return Learner(name=name, init=init, preferences=preferences, fit=fit, config=config, snapshot=policy_part)
-
-
-def policy_part(state: KernelState) -> KernelState:
-  """The part of a kernel learner's state that `preferences` reads: the dictionary's points
-  and mask, the cached α·k_a and the prior; the [C, C] Gram and factor become [1, 1]."""
-  one = jnp.zeros((1, 1), state.gram.dtype)
-  return state._replace(dictionary=state.dictionary._replace(chol=one), gram=one,
-                        feature_sum=jnp.zeros((1,), state.gram.dtype))
+  ks = kernel_spec(spec, config, target, update)
+  return Learner(name=name, init=functools.partial(init, ks), preferences=functools.partial(preferences, ks),
+                 fit=functools.partial(fit, ks), config=config, snapshot=policy_part)
