@@ -3,11 +3,8 @@
 The public API; internals may move. No MuJoCo here: environments live in `envs_mjx`.
 """
 
-from dpp_jax._xla_flags import apply_cpu_xla_flags as _apply_cpu_xla_flags
-
-_apply_cpu_xla_flags()
-
 from dpp_jax import operators, tabular  # noqa: E402
+from dpp_jax.xla_flags import configure_cpu  # noqa: E402
 from dpp_jax.buffer import Buffer, Transitions, buffer_add, buffer_init  # noqa: E402
 from dpp_jax.dictionary import (  # noqa: E402
   KernelDictionary,
@@ -57,6 +54,7 @@ __all__ = [
   "buffer_add",
   "buffer_init",
   "Checkpointer",
+  "configure_cpu",
   "dictionary_features",
   "dictionary_init",
   "dictionary_insert",

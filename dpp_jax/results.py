@@ -142,6 +142,24 @@ def summarise_grid(metrics: Mapping[str, np.ndarray], sweep) -> list[dict]:
   return rows
 
 
+def markdown_table(rows: Sequence[Mapping], columns: Sequence[tuple[str, str]]) -> str:
+  """A Markdown table of `rows` (dicts); `columns` are (header, key) pairs, where a key
+  may be ``"grid.NAME"`` for a swept value. Floats print with 3 significant digits."""
+
+  def cell(row, key):
+    value = row.get("grid", {}).get(key[5:]) if key.startswith("grid.") else row.get(key)
+    if value is None:
+      return "–"
+    if isinstance(value, float):
+      text = f"{value:.0f}" if abs(value) >= 100 else f"{value:.3g}"
+      return text.replace("-", "−")
+    return str(value)
+
+  lines = ["| " + " | ".join(h for h, _ in columns) + " |", "|" + "---|" * len(columns)]
+  lines += ["| " + " | ".join(cell(r, k) for _, k in columns) + " |" for r in rows]
+  return "\n".join(lines)
+
+
 def _cell(value):
   value = np.asarray(value)
   if value.dtype == bool:

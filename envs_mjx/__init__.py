@@ -6,9 +6,9 @@ construction arguments) with ``spec``, ``default_params()``, ``reset(params, key
 `make_env(name, **kwargs)` builds one by its registered name (`registered_envs()`).
 """
 
-from dpp_jax._xla_flags import apply_cpu_xla_flags
+from dpp_jax.xla_flags import configure_cpu
 
-apply_cpu_xla_flags()  # before jax creates its CPU backend (see dpp_jax/_xla_flags.py)
+configure_cpu()  # before jax creates its CPU backend (see dpp_jax/xla_flags.py)
 
 import contextlib  # noqa: E402
 import io  # noqa: E402

@@ -24,9 +24,9 @@ import dataclasses
 import os
 import time
 
-from dpp_jax._xla_flags import apply_cpu_xla_flags
+from dpp_jax.xla_flags import configure_cpu
 
-apply_cpu_xla_flags()
+configure_cpu()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

@@ -49,9 +49,9 @@ import json
 import os
 import time
 
-from dpp_jax._xla_flags import apply_cpu_xla_flags
+from dpp_jax.xla_flags import configure_cpu
 
-apply_cpu_xla_flags()
+configure_cpu()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

@@ -56,13 +56,13 @@ import dataclasses
 import os
 import time
 
-from dpp_jax._xla_flags import apply_cpu_xla_flags
+from dpp_jax.xla_flags import configure_cpu
 
 # jaxlib's CPU Cholesky/LU call scipy's OpenBLAS, whose own threads fight XLA's on a small
 # (or shared) CPU: on 2 shared cores a 363×363 Cholesky took 0.48 s with the default
 # threads and 0.8 ms with one (729×729 LU: 0.32 s vs 7 ms). Set before jax loads LAPACK.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-apply_cpu_xla_flags()
+configure_cpu()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

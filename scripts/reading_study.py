@@ -27,9 +27,9 @@ import os
 import sys
 import time
 
-from dpp_jax._xla_flags import apply_cpu_xla_flags
+from dpp_jax.xla_flags import configure_cpu
 
-apply_cpu_xla_flags()
+configure_cpu()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
@@ -38,7 +38,7 @@ import envs_mjx  # noqa: E402
 from dpp_jax.cli import HPARAM_FLAGS, _float_list  # noqa: E402
 from dpp_jax.learners import make_learner  # noqa: E402
 from dpp_jax.presets import get_preset  # noqa: E402
-from dpp_jax.results import device_name, summarise_grid  # noqa: E402
+from dpp_jax.results import device_name, markdown_table, summarise_grid  # noqa: E402
 from dpp_jax.sweep import make_sweep, run_sweep  # noqa: E402
 from dpp_jax.train import make_train  # noqa: E402
 
@@ -57,11 +57,21 @@ def main(argv=None):
   p.add_argument("--stop-at-success", action="store_true", help="the thesis's protocol (TrainConfig.stop_at_success)")
   p.add_argument("--seeds", type=int, default=10)
   p.add_argument("--seed-offset", type=int, default=0)
-  p.add_argument("--json", required=True, help="append one JSON line per grid point to this file")
+  p.add_argument("--json", help="append one JSON line per grid point to this file (required to run)")
+  p.add_argument("--markdown", help="comma list of JSON-lines files: print them as one Markdown table and exit")
   p.add_argument("--save-metrics", help="directory: the per-iteration metrics of each static combination as .npz")
   for flag, field in HPARAM_FLAGS.items():
     p.add_argument(f"--{flag}", type=_float_list, default=None, help=f"{field} (comma list: vmapped grid)")
+  p.add_argument("--x64", action="store_true", help="run in float64 (is float32 what limits a reading?)")
   args = p.parse_args(argv)
+  if args.markdown:
+    rows = [json.loads(line) for path in args.markdown.split(",") for line in open(path) if line.strip()]
+    print(markdown_table(rows, TABLE_COLUMNS))
+    return
+  if not args.json:
+    p.error("--json is required to run a study")
+  if args.x64:
+    jax.config.update("jax_enable_x64", True)
 
   grid = {f: getattr(args, f) for f in HPARAM_FLAGS.values() if getattr(args, f) is not None}
   statics = itertools.product(args.algos.split(","), map(int, args.dofs.split(",")), args.angles.split(","),
@@ -84,11 +94,12 @@ def main(argv=None):
     seconds = time.perf_counter() - start
     static = dict(algo=algo, dof=dof, angles=angles, preset=args.preset, seeds=args.seeds,
                   seed_offset=args.seed_offset, iterations=cfg.iterations, rollouts=cfg.rollouts,
-                  stop_at_success=cfg.stop_at_success, seconds=round(seconds, 1), device=device_name(), **options)
+                  stop_at_success=cfg.stop_at_success, seconds=round(seconds, 1), device=device_name(),
+                  dtype="float64" if args.x64 else "float32", **options)
     rows = [dict(static, **row) for row in summarise_grid(metrics, sweep)]
     if args.save_metrics:
       os.makedirs(args.save_metrics, exist_ok=True)
-      name = f"{algo}_{dof}_{angles}_{regularizer}_{options['prior']}_s{args.seed_offset}.npz"
+      name = f"{algo}_{dof}_{angles}_{regularizer}_{options['prior']}_s{args.seed_offset}{'_x64' if args.x64 else ''}.npz"
       np.savez_compressed(os.path.join(args.save_metrics, name), seeds=np.asarray(sweep.seeds),
                           grid=json.dumps(sweep.grid), **{k: np.asarray(v) for k, v in metrics.items()})
     with open(args.json, "a") as f:
@@ -98,6 +109,14 @@ def main(argv=None):
           file=sys.stderr, flush=True)
     for row in rows:
       print(_format(row), flush=True)
+
+
+TABLE_COLUMNS = (("algo", "algo"), ("n", "dof"), ("λ", "regularizer"), ("prior", "prior"),
+                 ("ρ_a", "grid.action_bandwidth"), ("dtype", "dtype"), ("seeds", "seed_offset"), ("runs", "runs"),
+                 ("success ever", "success_ever"), ("success final", "success_final"),
+                 ("first", "first_success_mean"), ("dict", "dict_final_mean"), ("full", "dictionary_full_runs"),
+                 ("jitter", "jitter_runs"), ("nan", "nan_runs"), ("best r", "best_test_reward_median"),
+                 ("final r", "test_reward_final_median"), ("s", "seconds"))
 
 
 def _format(row) -> str:

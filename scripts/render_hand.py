@@ -62,9 +62,9 @@ import sys
 import time
 from typing import Any, Callable, NamedTuple
 
-from dpp_jax._xla_flags import apply_cpu_xla_flags
+from dpp_jax.xla_flags import configure_cpu
 
-apply_cpu_xla_flags()
+configure_cpu()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

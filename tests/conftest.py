@@ -9,9 +9,9 @@ import os
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
-from dpp_jax._xla_flags import apply_cpu_xla_flags  # noqa: E402
+from dpp_jax.xla_flags import configure_cpu  # noqa: E402
 
-apply_cpu_xla_flags()
+configure_cpu()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

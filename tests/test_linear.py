@@ -188,7 +188,8 @@ def test_algorithm3_sampled_states_learns_line_world():
   hp = HParams(eta=1.0, eta_explore=1.0, gamma=0.9, sigma=0.01).as_arrays()
   train = jax.jit(jax.vmap(make_sampled_train(env, learner, cfg, sampler), in_axes=(0, None)))
   state, m = train(jax.random.split(jax.random.PRNGKey(0), 8), hp)
-  assert set(m) == {"bellman_error", "fit_residual", "nan", "test_reward", "success", "explore_reward", "iteration"}
+  assert set(m) == {"bellman_error", "fit_residual", "nan", "test_reward", "success", "explore_reward", "iteration",
+                    "invalid_hparams"}
   assert m["test_reward"].shape == (8, 10)
   assert state.buffer.data.action.shape == (8, 300)  # Alg. 3: the iteration's samples only
   obs = np.asarray(state.buffer.data.obs)

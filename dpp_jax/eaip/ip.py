@@ -82,7 +82,7 @@ def householder_r(m: jax.Array, n_cols: int) -> jax.Array:
   Returns Qᵀm [K, C]: its leading [n_cols, n_cols] block is R (upper triangular) of m's
   first n_cols columns, the rest of its first n_cols rows is Qᵀ applied to the other
   columns. Pure XLA (a `lax.fori_loop` over columns) on purpose: jaxlib's CPU LAPACK calls
-  (OpenBLAS, pinned to one thread by `dpp_jax._xla_flags`) were seen to hang inside
+  (OpenBLAS, pinned to one thread by `dpp_jax.xla_flags`) were seen to hang inside
   vmapped programs here.
   """
   rows = jnp.arange(m.shape[0])

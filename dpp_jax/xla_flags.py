@@ -1,4 +1,7 @@
-"""XLA flags the library needs on the CPU, set before JAX creates its backend.
+"""XLA flags the library needs on the CPU: `configure_cpu()`, called before JAX creates
+its backend. `import dpp_jax` does not call it (no environment changes at import); the
+`dpp-train` CLI, the scripts, the tests and `import envs_mjx` (whose MJX kinematics need
+it, below) do. A program that builds MJX environments itself calls it first.
 
 `--xla_cpu_use_fusion_emitters=false`: with the fusion emitters on (jax 0.10 CPU), deep
 kinematic chains compiled to code whose run time grew roughly exponentially with the
@@ -15,7 +18,8 @@ from importlib import metadata
 _CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
 
 
-def apply_cpu_xla_flags() -> None:
+def configure_cpu() -> None:
+  """Sets the environment variables below (idempotent; a no-op once set or opted out)."""
   # jaxlib's CPU Cholesky/LU run on OpenBLAS, whose threads fight XLA's own on small
   # machines (a 363×363 Cholesky: 0.48 s with default threads, 0.8 ms with one).
   os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")

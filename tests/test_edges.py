@@ -1,0 +1,32 @@
+"""The package's edges: importing it changes nothing; envs_mjx uses public names only."""
+
+import ast
+import os
+import pathlib
+import subprocess
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_import_dpp_jax_leaves_the_environment_alone():
+  code = ("import os; before = dict(os.environ); import dpp_jax; "
+          "changed = {k for k in set(before) | set(os.environ) if before.get(k) != os.environ.get(k)}; "
+          "assert not changed, changed")
+  env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "OPENBLAS_NUM_THREADS")}
+  subprocess.run([sys.executable, "-c", code], check=True, env=env, cwd=ROOT)
+
+
+def test_configure_cpu_sets_the_openblas_threads_and_is_idempotent():
+  code = ("import os; import dpp_jax; dpp_jax.configure_cpu(); first = dict(os.environ); dpp_jax.configure_cpu(); "
+          "assert os.environ['OPENBLAS_NUM_THREADS'] == '1' and dict(os.environ) == first")
+  env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "OPENBLAS_NUM_THREADS")}
+  subprocess.run([sys.executable, "-c", code], check=True, env=env, cwd=ROOT)
+
+
+def test_envs_mjx_imports_only_public_dpp_jax_names():
+  for path in (ROOT / "envs_mjx").rglob("*.py"):
+    for node in ast.walk(ast.parse(path.read_text())):
+      if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("dpp_jax"):
+        assert not any(part.startswith("_") for part in node.module.split(".")), (path, node.module)
+        assert not any(alias.name.startswith("_") for alias in node.names), (path, node.module)
