@@ -325,6 +325,9 @@ def main(argv=None) -> int:
   write_json(os.path.join(args.out, "summary.json"), summary)
   print(f"dpp-train: success ever {ever.mean():.0%}, at the final iteration {success[:, -1].mean():.0%}; "
         f"wrote {args.out}/metrics.csv, learning_curve.png and summary.json ({seconds[-1]:.1f}s)")
+  if "best_policy_success_final_rate" in summary:
+    print(f"dpp-train: the best-policy snapshot (--keep-best, TrainState.best) succeeds in "
+          f"{summary['best_policy_success_final_rate']:.0%} of runs at the last iteration")
   if summary.get("dictionary_full_runs"):
     print(f"dpp-train: warning: the dictionary filled up (capacity {learner.config.capacity}) in "
           f"{summary['dictionary_full_runs']} run(s); later candidates were not added", file=sys.stderr)

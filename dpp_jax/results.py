@@ -216,7 +216,12 @@ def plot_learning_curves(path: str, metrics: Mapping[str, np.ndarray], labels: S
     lo, hi = np.percentile(r, [10, 90], axis=0)
     line, = ax_r.plot(iterations, mean, label=f"{label} (n={len(idx)})")
     ax_r.fill_between(iterations, lo, hi, alpha=0.2, color=line.get_color())
-    ax_s.plot(iterations, success[idx].mean(axis=0), color=line.get_color(), label=label)
+    ax_s.plot(iterations, success[idx].mean(axis=0), color=line.get_color(), label=f"{label}: this iteration's policy")
+    if "best_success" in metrics:  # TrainConfig.keep_best: what the best-policy snapshot holds
+      best = np.asarray(metrics["best_test_reward"], np.float64)[idx]
+      ax_r.plot(iterations, np.median(best, axis=0), color=line.get_color(), ls=":", label=f"{label}: best so far (median)")
+      ax_s.plot(iterations, np.asarray(metrics["best_success"], np.float64)[idx].mean(axis=0), color=line.get_color(),
+                ls=":", label=f"{label}: best-policy snapshot")
   ax_r.set_yscale("symlog", linthresh=1.0)
   if success_threshold is not None:
     ax_r.axhline(success_threshold, color="k", lw=0.8, ls="--", label="success threshold")
@@ -226,6 +231,8 @@ def plot_learning_curves(path: str, metrics: Mapping[str, np.ndarray], labels: S
   ax_s.set_ylabel("success rate")
   ax_s.set_ylim(-0.02, 1.02)
   ax_r.legend(fontsize=7)
+  if "best_success" in metrics:
+    ax_s.legend(fontsize=7)
   if title:
     fig.suptitle(title)
   fig.tight_layout()
