@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import chex
 import jax
 import jax.numpy as jnp
 
@@ -52,8 +53,16 @@ def buffer_init(capacity: int, obs_size: int, dtype=None) -> Buffer:
 
 def buffer_add(buffer: Buffer, batch: Transitions) -> Buffer:
   """Appends a batch at row `size` (the caller sizes the buffer so it never overflows;
-  `dynamic_update_slice` would clamp the offset instead of overwriting)."""
+  `dynamic_update_slice` would clamp the offset instead of overwriting).
+
+  The batch's shapes are checked against the buffer's when traced (chex): a batch of
+  another observation size or with a non-scalar reward fails here, naming the arrays,
+  instead of deep inside `dynamic_update_slice`."""
   n = batch.action.shape[0]
+  chex.assert_rank([batch.obs, batch.action, batch.reward, batch.next_obs], [2, 1, 1, 2])
+  chex.assert_equal_shape([batch.obs, batch.next_obs])
+  chex.assert_equal_shape_prefix([batch.obs, batch.action, batch.reward], 1)
+  chex.assert_equal_shape_suffix([batch.obs, buffer.data.obs], 1)
   data = jax.tree.map(
     lambda buf, new: jax.lax.dynamic_update_slice_in_dim(buf, new.astype(buf.dtype), buffer.size, 0),
     buffer.data,

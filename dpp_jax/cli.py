@@ -129,8 +129,37 @@ def _learner_capacity(learner):
   return capacity if isinstance(capacity, int) and not isinstance(capacity, bool) else None
 
 
+def help_epilog() -> str:
+  """The algorithms, environments and presets (with their values) for ``--help``."""
+  from dpp_jax.presets import PRESETS
+
+  families = {
+    "kernel dictionary (--capacity, --ridge, --prior, --regularizer)": learner_registry.KERNEL_ALGOS,
+    "RBF grid (--rbf-per-dim, --solver; ludpp/lulspi: --nearest, --active-capacity)": learner_registry.GRID_ALGOS,
+    "neural (--learning-rate)": tuple(a for a in learner_registry.LEARNERS
+                                      if a not in learner_registry.KERNEL_ALGOS + learner_registry.GRID_ALGOS),
+  }
+  lines = ["algorithms (--algo):"] + [f"  {', '.join(names)}: {what}" for what, names in families.items()]
+  try:  # envs_mjx is the MuJoCo package; it is only named here, never required by dpp_jax
+    envs = ", ".join(importlib.import_module("envs_mjx").registered_envs())
+  except ImportError:
+    envs = "(envs_mjx is not installed)"
+  lines += ["", f"environments (--env): {envs}; reacher: --dof, --angles, --kinematics, --actions; "
+            "pendulum: --torques", "", "presets (--preset; values for --dof 5, flags override them):"]
+  for name, make in PRESETS.items():
+    preset = make(5)
+    t, hp = preset.train, preset.hparams
+    values = " ".join(f"{k}={v:g}" for k, v in hp._asdict().items() if k in (
+      "eta", "eta_explore", "gamma", "sigma", "tol", "state_bandwidth", "action_bandwidth"))
+    learner = " ".join(f"{k}={v}" for k, v in preset.learner.items())
+    lines.append(f"  {name}: T={t.iterations} I={t.rollouts} J={t.steps} {values} {learner}")
+  lines.append("  (at --dof >= 20 the thesis presets use I=10, TOL=0.05 and capacity 4096)")
+  return "\n".join(lines)
+
+
 def build_parser() -> argparse.ArgumentParser:
-  p = argparse.ArgumentParser(prog="dpp-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = argparse.ArgumentParser(prog="dpp-train", description=__doc__, epilog=help_epilog(),
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--env", default="reacher", help="environment (default: reacher)")
   p.add_argument("--dof", type=int, default=5, help="reacher degrees of freedom, 1..40 (default: 5)")
   p.add_argument("--angles", choices=["relative", "absolute"], default="relative", help="reacher angle convention")
@@ -145,7 +174,8 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--rollouts", "-I", type=int, help="I, rollouts per iteration")
   p.add_argument("--steps", "-J", type=int, help="J, steps per rollout")
   p.add_argument("--seeds", type=int, default=4, help="number of seeds per grid point (seeds 0..S-1 + --seed-offset; default 4)")
-  p.add_argument("--seed-offset", type=int, default=0)
+  p.add_argument("--seed-offset", type=int, default=0,
+                 help="first seed (default 0): choose settings on some seeds, report them on others")
   for flag, field in HPARAM_FLAGS.items():
     p.add_argument(f"--{flag}", type=_float_list, help=f"{field} (comma-separated list sweeps)")
   p.add_argument("--capacity", type=int, help="kernel dictionary capacity C")

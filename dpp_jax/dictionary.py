@@ -27,8 +27,8 @@ Conventions:
     0, so keep TOL well above the δ error (float32: ~1e-5, see Numerics; the thesis uses
     0.025–1).
 
-How `dictionary_insert` avoids M sequential triangular solves (DESIGN.md, "Performance
-ideas"): one batched solve Z = L⁻¹ K(D, X) [C, M] gives every candidate's projection and
+How `dictionary_insert` avoids M sequential triangular solves (docs/design_notes.md,
+"Performance ideas"): one batched solve Z = L⁻¹ K(D, X) [C, M] gives every candidate's projection and
 δ_j = 1 − ‖Z[:, j]‖² against the current dictionary. δ only shrinks as D grows, so a
 candidate whose δ is already ≤ TOL is rejected without further work. Accepting candidate m
 at slot p makes row p of L equal to [Z[:p, m], √δ_m] and updates every candidate's

@@ -23,12 +23,14 @@ from envs_mjx.finger import Finger, FingerParams, FingerState, finger_mjcf  # no
 from envs_mjx.host_reacher import MujocoReacherHostEnv  # noqa: E402
 from envs_mjx.pendulum import Pendulum, PendulumParams, PendulumState  # noqa: E402
 from envs_mjx.reacher import Reacher, ReacherParams, ReacherState, reacher_mjcf  # noqa: E402
+from envs_mjx.primitives import PrimitiveActions, reacher_primitive_env, reacher_primitives  # noqa: E402
 
 _REGISTRY = {
   "bottle_cap": BottleCap,
   "finger": Finger,
   "pendulum": Pendulum,
   "reacher": Reacher,
+  "reacher_primitives": reacher_primitive_env,
 }
 
 
@@ -63,6 +65,7 @@ __all__ = [
   "Pendulum",
   "PendulumParams",
   "PendulumState",
+  "PrimitiveActions",
   "Reacher",
   "ReacherParams",
   "ReacherState",
@@ -70,5 +73,7 @@ __all__ = [
   "finger_mjcf",
   "make_env",
   "reacher_mjcf",
+  "reacher_primitive_env",
+  "reacher_primitives",
   "registered_envs",
 ]

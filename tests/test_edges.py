@@ -30,3 +30,18 @@ def test_envs_mjx_imports_only_public_dpp_jax_names():
       if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("dpp_jax"):
         assert not any(part.startswith("_") for part in node.module.split(".")), (path, node.module)
         assert not any(alias.name.startswith("_") for alias in node.names), (path, node.module)
+
+
+def test_a_batch_of_the_wrong_shape_is_refused_at_the_buffer():
+  import jax.numpy as jnp
+  import pytest
+
+  from dpp_jax.buffer import Transitions, buffer_add, buffer_init
+
+  buffer = buffer_init(10, 3)
+  good = Transitions(jnp.zeros((2, 3)), jnp.zeros(2, jnp.int32), jnp.zeros(2), jnp.zeros((2, 3)))
+  assert int(buffer_add(buffer, good).size) == 2
+  with pytest.raises(AssertionError, match="rank"):  # a vector reward per step
+    buffer_add(buffer, good._replace(reward=jnp.zeros((2, 1))))
+  with pytest.raises(AssertionError, match="shape"):  # another env's observation size
+    buffer_add(buffer, good._replace(obs=jnp.zeros((2, 4)), next_obs=jnp.zeros((2, 4))))

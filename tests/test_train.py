@@ -21,20 +21,20 @@ def _train(env=None, capacity=64, cfg=CFG, **kw):
 
 
 def test_new_eta_or_tol_value_does_not_retrace():
-  traces = []
+  import chex
+
+  chex.clear_trace_counter()
   train = _train()
 
-  def counted(key, hp):
-    traces.append(1)
+  def run(key, hp):
     return train(key, hp)
 
-  jitted = jax.jit(counted)
+  jitted = jax.jit(chex.assert_max_traces(run, n=1))  # a second trace raises
   key = jax.random.PRNGKey(0)
   out = []
   for eta, tol in [(1.0, 0.05), (0.1, 0.05), (0.1, 0.2), (3.0, 0.01)]:
     _, m = jitted(key, HP._replace(eta=eta, tol=tol).as_arrays())
     out.append(np.asarray(m["dictionary_size"])[-1])
-  assert len(traces) == 1
   assert len(set(out)) > 1  # the values did reach the program
 
 
