@@ -92,8 +92,9 @@ def test_primal_fit_equals_numpy_reference(x64, rule):
     y = p_s[np.arange(n), act] + rew + 0.9 * _np_softmax_mean(p_n, 0.7) - _np_softmax_mean(p_s, 0.7)
     ref = np.linalg.solve(a_mat, phi.T @ y)
   elif rule == "lspe":
-    y = rew + 0.9 * p_n.max(1) - p_s[np.arange(n), act]
-    ref = theta_prev + 0.6 * np.linalg.solve(a_mat, phi.T @ y)
+    # θ + β·A⁻¹B, B = Φᵀ(y − Φθ) − λθ: the kernel KLSPE's update (Jung & Polani 2007).
+    td = rew + 0.9 * p_n.max(1) - p_s[np.arange(n), act]
+    ref = theta_prev + 0.6 * np.linalg.solve(a_mat, phi.T @ td - 0.1**2 * n * theta_prev)
   else:
     phi_next = _np_phi(grid, nxt, p_n.argmax(1))
     ref = np.linalg.solve(phi.T @ (phi - 0.9 * phi_next) + 0.1**2 * n * np.eye(grid.size), phi.T @ rew)

@@ -375,9 +375,13 @@ def linear_learner(rule: Rule, spec: EnvSpec, config: LinearConfig | None = None
     if rule == "sadpp":
       new_weights = ops.ridge(state, buffer, chunk, quantity * w, reg)
     elif rule == "lspe":
-      delta = ops.ridge(state, buffer, chunk, quantity * w, reg)
+      # θ ← θ + β·A⁻¹B with A = ΦᵀΦ + λI and B = Φᵀ(y − Φθ) − λθ (the negative gradient of
+      # the ridge loss at θ): θ + β(θ* − θ), θ* the ridge fit to y = r + γ max_a Q_k(s', a).
+      # The same update as the kernel KLSPE (learners.kernel, "iterative").
+      q_sa = jnp.take_along_axis(psi_tm1, data.action[:, None], axis=1)[:, 0]
+      theta_star = ops.ridge(state, buffer, chunk, (quantity + q_sa) * w, reg)
       old = ops.weights(state)
-      new_weights = old + hparams.beta * delta
+      new_weights = old + hparams.beta * (theta_star - old)
     else:
       new_weights = ops.lstd(state, buffer, chunk, quantity, hparams.gamma, reg)
 
