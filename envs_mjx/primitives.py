@@ -56,6 +56,7 @@ from envs_mjx import reacher as reacher_mod
 
 DEFAULT_SIZES = (0.0875, 0.35)  # rad: 5° and 20° joint moves
 DEFAULT_STEPS_PER_ACTION = 10
+DEFAULT_MOVE_FRACTION = 0.6  # the move takes 6 of 10 steps, the tracker settles in the last 4
 DEMO_SAMPLES_PER_STEP = 10  # the DMP is fitted and integrated on a 10× finer grid
 MAX_PRIMITIVES = 4096
 
@@ -73,13 +74,15 @@ class PrimitiveParams(NamedTuple):
   waypoints: jax.Array
 
 
-def min_jerk(displacement: np.ndarray, n_samples: int) -> np.ndarray:
+def min_jerk(displacement: np.ndarray, n_samples: int, move_fraction: float = 1.0) -> np.ndarray:
   """Minimum-jerk path from 0 to ``displacement`` [n] in ``n_samples`` samples → [n_samples, n].
 
-  y(s) = d·(10 s³ − 15 s⁴ + 6 s⁵), s ∈ [0, 1]: at rest at both ends, the synthetic
-  demonstration of a joint move (Appendix A fits DMPs to demonstrations).
+  y(s) = d·(10 s³ − 15 s⁴ + 6 s⁵) with s = min(t / move_fraction, 1), t ∈ [0, 1]: at rest
+  at both ends, the move in the first ``move_fraction`` of the time and a hold at d for
+  the rest; the synthetic demonstration of a joint move (Appendix A fits DMPs to
+  demonstrations).
   """
-  s = np.linspace(0.0, 1.0, n_samples)[:, None]
+  s = np.minimum(np.linspace(0.0, 1.0, n_samples) / move_fraction, 1.0)[:, None]
   return (10 * s**3 - 15 * s**4 + 6 * s**5) * np.asarray(displacement, np.float64)[None, :]
 
 
@@ -123,7 +126,7 @@ def dmp_movements(demos: np.ndarray, config: eaip.DMPConfig | None = None) -> np
 
 
 def reacher_primitives(dof: int = 2, sizes: Sequence[float] = DEFAULT_SIZES, mode: str = "grid",
-                       steps_per_action: int = DEFAULT_STEPS_PER_ACTION,
+                       steps_per_action: int = DEFAULT_STEPS_PER_ACTION, move_fraction: float = DEFAULT_MOVE_FRACTION,
                        config: eaip.DMPConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
   """The reacher's primitive set: DMPs fitted to minimum-jerk joint moves (ch. 6, App. A).
 
@@ -132,6 +135,9 @@ def reacher_primitives(dof: int = 2, sizes: Sequence[float] = DEFAULT_SIZES, mod
     sizes: move sizes (rad); see `primitive_displacements` for ``mode``.
     steps_per_action: K, the control steps a primitive lasts; demonstrations have
       10·K + 1 samples (the DMP's integration grid, finer than the control steps).
+    move_fraction: the demonstrated move takes this fraction of the K steps and holds its
+      end for the rest, so the base actions' tracking (one joint per step on the reacher)
+      can catch up with the movement before the macro step ends.
     config: DMP constants (default `dpp_jax.eaip.dmp_config` of the demo length).
 
   Returns:
@@ -140,7 +146,9 @@ def reacher_primitives(dof: int = 2, sizes: Sequence[float] = DEFAULT_SIZES, mod
   """
   k = _check_steps(steps_per_action)
   n_samples = DEMO_SAMPLES_PER_STEP * k + 1
-  demos = np.stack([min_jerk(d, n_samples) for d in primitive_displacements(dof, sizes, mode)])
+  if not 0.0 < move_fraction <= 1.0:
+    raise ValueError(f"move_fraction must lie in (0, 1], got {move_fraction!r}")
+  demos = np.stack([min_jerk(d, n_samples, move_fraction) for d in primitive_displacements(dof, sizes, mode)])
   return dmp_movements(demos, config), demos
 
 
@@ -256,7 +264,7 @@ class PrimitiveActions:
     """
     p = self.spec.num_actions
     valid = (action >= 0) & (action < p)
-    path = params.waypoints[jnp.clip(action, 0, p - 1)] * valid
+    path = jnp.where(valid, params.waypoints[jnp.clip(action, 0, p - 1)], 0.0)
     table = self.delta_table(params)
     theta0 = self.base_env.observe(params.base, state)
 
@@ -277,8 +285,9 @@ class PrimitiveActions:
 
 def reacher_primitive_env(dof: int = 2, angles: str = "absolute", kinematics: str = "analytic",
                           steps_per_action: int = DEFAULT_STEPS_PER_ACTION,
-                          sizes: Sequence[float] = DEFAULT_SIZES, mode: str = "grid") -> PrimitiveActions:
+                          sizes: Sequence[float] = DEFAULT_SIZES, mode: str = "grid",
+                          move_fraction: float = DEFAULT_MOVE_FRACTION) -> PrimitiveActions:
   """The §5.2.1 reacher (single-joint base actions) with `reacher_primitives` as its action set."""
   base = reacher_mod.Reacher(dof=dof, angles=angles, kinematics=kinematics)
-  movements, _ = reacher_primitives(dof, sizes, mode, steps_per_action)
+  movements, _ = reacher_primitives(dof, sizes, mode, steps_per_action, move_fraction)
   return PrimitiveActions(base, movements, steps_per_action)
