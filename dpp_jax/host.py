@@ -62,7 +62,7 @@ import numpy as np
 from dpp_jax import operators
 from dpp_jax.buffer import Transitions, buffer_add
 from dpp_jax.env import EnvSpec
-from dpp_jax.hparams import HParams, validate_hparams
+from dpp_jax.hparams import HParams, hparams_violations, validate_hparams
 from dpp_jax.learners.base import Learner
 from dpp_jax.train import TrainConfig, TrainState, exploration_logits, initial_state
 
@@ -223,6 +223,7 @@ def make_host_trainer(
     learner_state, fit_metrics = learner.fit(state.learner_state, buffer, batch, hparams)
     metrics = dict(fit_metrics)
     metrics["explore_reward"] = jnp.mean(batch.reward)
+    metrics["invalid_hparams"] = hparams_violations(hparams)  # the same flag as dpp_jax.train
     return TrainState(learner_state, buffer, next_key, state.iteration + 1), metrics
 
   iteration_keys = jax.jit(_iteration_keys, static_argnums=(1, 2))
