@@ -157,9 +157,17 @@ def help_epilog() -> str:
   return "\n".join(lines)
 
 
+class _Parser(argparse.ArgumentParser):
+  """Builds the epilog only when help is printed: it names envs_mjx's environments, and
+  importing MuJoCo is not worth it for a run that fails on a bad flag."""
+
+  def format_help(self) -> str:
+    self.epilog = help_epilog()
+    return super().format_help()
+
+
 def build_parser() -> argparse.ArgumentParser:
-  p = argparse.ArgumentParser(prog="dpp-train", description=__doc__, epilog=help_epilog(),
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = _Parser(prog="dpp-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--env", default="reacher", help="environment (default: reacher)")
   p.add_argument("--dof", type=int, default=5, help="reacher degrees of freedom, 1..40 (default: 5)")
   p.add_argument("--angles", choices=["relative", "absolute"], default="relative", help="reacher angle convention")

@@ -160,6 +160,24 @@ def run_sweep(train, sweep: Sweep, *, shard: bool = False, devices=None):
   return jax.jit(jax.vmap(train))(sweep.keys, sweep.hparams)
 
 
+def timed_sweep(train, sweep: Sweep):
+  """`run_sweep` with compilation and the run timed apart (benchmarks and studies).
+
+  Returns:
+    (states, metrics [B, T] on the host, {"compile_s": ..., "run_s": ...}).
+  """
+  import time
+
+  fn = jax.jit(jax.vmap(train))
+  start = time.perf_counter()
+  compiled = fn.lower(sweep.keys, sweep.hparams).compile()
+  compile_s = time.perf_counter() - start
+  start = time.perf_counter()
+  states, metrics = jax.block_until_ready(compiled(sweep.keys, sweep.hparams))
+  run_s = time.perf_counter() - start
+  return states, jax.device_get(metrics), dict(compile_s=compile_s, run_s=run_s)
+
+
 def select_run(tree, index: int):
   """The `index`-th run of a batched pytree (sweep states, metrics or hparams)."""
   return jax.tree.map(lambda x: x[index], tree)

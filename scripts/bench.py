@@ -29,7 +29,7 @@ import envs_mjx  # noqa: E402
 from dpp_jax.kernels import HIGHEST, gaussian_kernel_matrix  # noqa: E402
 from dpp_jax.learners import kdpp  # noqa: E402
 from dpp_jax.presets import thesis_preset  # noqa: E402
-from dpp_jax.sweep import make_sweep  # noqa: E402
+from dpp_jax.sweep import make_sweep, timed_sweep  # noqa: E402
 from dpp_jax.train import make_train  # noqa: E402
 from dpp_jax.results import device_name  # noqa: E402
 import dataclasses  # noqa: E402
@@ -44,14 +44,8 @@ def bench_train(dof: int, batch: int, iterations: int | None, kinematics: str, c
     learner_kw["capacity"] = capacity
   learner = kdpp(env.spec, **learner_kw)
   sweep = make_sweep(preset.hparams, seeds=range(batch))
-  fn = jax.jit(jax.vmap(make_train(env, learner, cfg)))
-  t0 = time.perf_counter()
-  compiled = fn.lower(sweep.keys, sweep.hparams).compile()
-  compile_s = time.perf_counter() - t0
-  t0 = time.perf_counter()
-  _, metrics = compiled(sweep.keys, sweep.hparams)
-  metrics = jax.block_until_ready(metrics)
-  run_s = time.perf_counter() - t0
+  _, metrics, seconds = timed_sweep(make_train(env, learner, cfg), sweep)
+  compile_s, run_s = seconds["compile_s"], seconds["run_s"]
   samples = batch * cfg.iterations * cfg.samples_per_iteration
   size = np.asarray(metrics["dictionary_size"])[:, -1]
   return dict(

@@ -22,20 +22,18 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import time
 
 from dpp_jax.xla_flags import configure_cpu
 
 configure_cpu()
 
-import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import envs_mjx  # noqa: E402
 from dpp_jax.learners import deep_dpp, deep_fqi, kdpp  # noqa: E402
 from dpp_jax.presets import get_preset  # noqa: E402
 from dpp_jax.results import device_name, plot_learning_curves, summarise_runs, write_json  # noqa: E402
-from dpp_jax.sweep import make_sweep  # noqa: E402
+from dpp_jax.sweep import make_sweep, timed_sweep  # noqa: E402
 from dpp_jax.train import make_train  # noqa: E402
 
 # Tuning variants: name -> DeepConfig overrides (docs/deep_dpp.md discusses them).
@@ -62,14 +60,8 @@ def _floats(text):
 def run_cell(env, learner, train_cfg, base, seeds, grid=None):
   """One compiled, vmapped call over seeds (x grid). Returns (metrics [B, T], sweep, seconds)."""
   sweep = make_sweep(base, seeds, grid)
-  fn = jax.jit(jax.vmap(make_train(env, learner, train_cfg)))
-  start = time.perf_counter()
-  compiled = fn.lower(sweep.keys, sweep.hparams).compile()
-  compile_s = time.perf_counter() - start
-  start = time.perf_counter()
-  _, metrics = compiled(sweep.keys, sweep.hparams)
-  metrics = jax.device_get(metrics)
-  return metrics, sweep, dict(compile_s=compile_s, run_s=time.perf_counter() - start)
+  _, metrics, seconds = timed_sweep(make_train(env, learner, train_cfg), sweep)
+  return metrics, sweep, seconds
 
 
 def _diagnostics(metrics):
