@@ -44,7 +44,12 @@ Angle convention (``angles=``), a choice the thesis leaves open:
   - ``"absolute"``: θ_i is the absolute angle of link i from the x-axis, clipped to ±π/2,
     and the hinges get ``qpos_i = θ_i − θ_{i−1}`` (θ_{−1} = 0), which lies in [−π, π]; the
     same chain is generated with hinge ranges ±π. The 2-DOF target is then reachable
-    exactly: θ = (arccos 0.683, −arccos 0.683).
+    exactly: θ = (arccos 0.683, −arccos 0.683). But one step turns one link alone, so the
+    tip moves ≤ 0.0875/n per step, and success needs at least ≈ 5.12·n steps
+    (`success_step_bound`, proved there): 52 of the 100 at n = 10, and more than the
+    horizon from n = 20 on. Absolute angles therefore cannot be the thesis's convention
+    at 20 and 40 DOF, where it reports success; the text's "angle in the i-th joint" is
+    the relative one.
 
 Kinematics backend (``kinematics=``): ``"mjx"`` (default) runs `mujoco.mjx.kinematics` on
 an `mjx.Data` with ``qpos`` set and reads ``site_xpos`` of the end-effector site;
@@ -248,6 +253,35 @@ def _action_table(dof: int, actions: str = "single_joint") -> np.ndarray:
     for k, inc in enumerate(INCREMENTS):
       table[4 * i + k, i] = inc / ACTION_UNIT
   return table
+
+
+def success_step_bound(dof: int, angles: Angles = "relative") -> int:
+  """A proven lower bound on the steps from θ = 0 to a successful last state (§5.2.1 task).
+
+  Success needs ‖p − target‖ < d, d = √(−SUCCESS_THRESHOLD / REWARD_SCALE) ≈ 0.0316 m;
+  one step of the single-joint action set changes one θ_i by at most Δ = 0.0875 rad.
+  - ``"absolute"``: success needs p_x = (1/n)·Σ cos θ_i < x_t + d, so
+    Σ (1 − cos θ_i) > n·(1 − x_t − d). On |θ| ≤ π/2, 1 − cos θ ≤ (2/π)·|θ| (1 − cos is
+    convex there, so it lies below its chord), hence Σ|θ_i| > n·(1 − x_t − d)·π/2; each step
+    adds at most Δ to Σ|θ_i|. The bound is ≈ 5.12·n steps: 52 at n = 10, 103 at n = 20 and
+    205 at n = 40, past the horizon J = 100 from n = 20 on (no rollout of the task can
+    succeed there), and more than half the horizon of only full-size moves at n = 10.
+  - ``"relative"``: a step rotates the chain beyond joint i about that joint by at most Δ,
+    moving the tip by at most Δ·(distance to the joint) ≤ Δ·1 m, so at least
+    (‖p_0 − target‖ − d)/Δ ≈ 3.3 steps, a weak bound: a scripted reach bending three joints
+    succeeds in 33–45 steps at every n from 2 to 40 (tests/test_reacher.py), within the
+    horizon. The same test reaches the absolute target in 22, 36 and 72 steps at n = 2, 5, 10.
+
+  Returns the smallest integer k that the inequality allows (the bound is strict).
+  """
+  n = _check_dof(dof)
+  d = math.sqrt(-SUCCESS_THRESHOLD / REWARD_SCALE)
+  x_t, y_t = TARGET
+  if _check_angles(angles) == "absolute":
+    need = n * (1.0 - x_t - d) * (math.pi / 2) / ACTION_UNIT
+  else:
+    need = (math.hypot(1.0 - x_t, y_t) - d) / ACTION_UNIT
+  return math.floor(need) + 1
 
 
 @dataclasses.dataclass(frozen=True)

@@ -220,6 +220,101 @@ def test_relative_two_dof_cannot_reach_target():
   assert np.all(np.linalg.norm(np.asarray(ee), axis=1) > np.sqrt(0.5) - 1e-6)
 
 
+# --- the step budget: can a 100-step rollout reach the target at all? ----------------
+
+
+def _moves(theta):
+  """Single-joint actions taking θ = 0 to `theta` (on the 0.0175 lattice): 5° moves first."""
+  actions = []
+  for i, t in enumerate(np.asarray(theta)):
+    k_small = int(round(abs(t) / 0.0175))
+    big, small = divmod(k_small, 5)
+    sign = t >= 0
+    actions += [4 * i + (3 if sign else 0)] * big + [4 * i + (2 if sign else 1)] * small
+  return actions
+
+
+def _fk_np(theta, angles):
+  phi = np.cumsum(theta, -1) if angles == "relative" else theta
+  return np.stack([np.cos(phi).sum(-1), np.sin(phi).sum(-1)], -1) / theta.shape[-1]
+
+
+def _scripted_reach(n, angles):
+  """A configuration on the action lattice that succeeds, found by a small grid search.
+
+  absolute: m links bent alternately to ±b (symmetric, so p_y = 0), m the smallest even
+  number with cos b ≥ 0; relative: bends at joints 0, n/3, 2n/3 (0 and 1 at n = 2) to
+  (−c, b, b), b and c on the lattice, the best of the grid."""
+  lattice = np.arange(0, 91) * 0.0175  # 0 … 1.575 rad
+  lattice = lattice[lattice <= np.pi / 2]
+  if angles == "absolute":
+    m = 2 * math.ceil(n * (1 - TARGET[0]) / 2)
+    theta = np.zeros((lattice.size, n))
+    theta[:, :m:2], theta[:, 1:m:2] = lattice[:, None], -lattice[:, None]
+  else:
+    joints = (0, 1) if n == 2 else (0, round(n / 3), round(2 * n / 3))
+    b, c = np.meshgrid(lattice, lattice, indexing="ij")
+    theta = np.zeros(b.shape + (n,))
+    theta[..., joints[0]] = -c
+    for j in joints[1:]:
+      theta[..., j] = b
+    theta = theta.reshape(-1, n)
+  reward = -1000.0 * ((_fk_np(theta, angles) - TARGET) ** 2).sum(-1)
+  return theta[reward.argmax()]
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _run_actions(env, params, actions):
+  """Step `env` from reset through `actions`; returns every state and reward."""
+  def body(state, a):
+    state, reward = env.step(params, state, a)
+    return state, (state, reward)
+  return jax.lax.scan(body, env.reset(params, jax.random.key(0)), actions)[1]
+
+
+@pytest.mark.parametrize("n, angles", [(2, "absolute"), (5, "absolute"), (10, "absolute"),
+                                       (2, "relative"), (10, "relative"), (20, "relative"),
+                                       (40, "relative")])
+def test_scripted_reach_within_the_horizon(n, angles):
+  """The task is solvable within J = 100 steps where the bound allows it: a scripted
+  single-joint action sequence, run through `Reacher.step`, ends with reward > −1, in at
+  least `success_step_bound` steps."""
+  env = Reacher(n, angles=angles, kinematics="analytic")
+  actions = _moves(_scripted_reach(n, angles))
+  bound = reacher_module.success_step_bound(n, angles)
+  assert bound <= len(actions) <= env.spec.horizon
+  stop = 4 * n
+  padded = jnp.asarray(actions + [stop] * (env.spec.horizon - len(actions)), jnp.int32)
+  _, rewards = _run_actions(env, env.default_params(), padded)
+  assert rewards[-1] > env.spec.success_threshold
+  assert np.all(np.asarray(rewards[: bound - 1]) <= env.spec.success_threshold)  # not before the bound
+
+
+def test_success_step_bound_values():
+  bound = reacher_module.success_step_bound
+  assert [bound(n, "absolute") for n in (2, 5, 10, 20, 40)] == [11, 26, 52, 103, 205]
+  assert all(bound(n, "relative") == 4 for n in (2, 10, 40))
+  with pytest.raises(ValueError, match="angles"):
+    bound(5, "polar")
+
+
+@pytest.mark.parametrize("n, angles", [(20, "absolute"), (10, "relative")])
+def test_one_step_moves_the_tip_at_most_the_bound_allows(n, angles):
+  """The premises of `success_step_bound`, on the real step over random actions: one step
+  moves the tip by at most Δ/n (absolute: one link of length 1/n turns by ≤ Δ) or Δ
+  (relative: the rest of the arm turns about one joint), and Σ|θ_i| grows by at most Δ."""
+  env = Reacher(n, angles=angles, kinematics="analytic")
+  actions = jax.random.randint(jax.random.key(4), (200,), 0, env.spec.num_actions, jnp.int32)
+  states, _ = _run_actions(env, env.default_params(), actions)
+  tips = np.concatenate([[[1.0, 0.0]], np.asarray(states.end_effector)])
+  moved = np.linalg.norm(np.diff(tips, axis=0), axis=1)
+  limit = 0.0875 / n if angles == "absolute" else 0.0875
+  assert moved.max() <= limit * (1 + 1e-4)
+  assert moved.max() > 0.5 * limit  # the premise is nearly attained, not vacuous
+  l1 = np.abs(np.asarray(states.theta)).sum(1)
+  assert np.all(l1 <= 0.0875 * np.arange(1, 201) + 1e-5)
+
+
 # --- reward, clipping, stop, actions -------------------------------------------------
 
 
