@@ -1,5 +1,6 @@
 """Checkpoints: bit-identical resume, crash safety under SIGKILL, clear errors, NaN guard."""
 
+import asyncio
 import functools
 import glob
 import os
@@ -15,6 +16,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import orbax.checkpoint as ocp
 import pytest
 
 from dpp_jax import checkpoint as ck
@@ -307,14 +309,15 @@ WORKER = textwrap.dedent("""
   print("start", start, flush=True)
   die_at = start + 2
 
-  if mode == "before-rename":  # killed after a step is fully written, just before its rename
-    from orbax.checkpoint._src.path import async_path
-    rename = async_path.rename
-    async def dying_rename(src, dst, *a, **k):
-      if ".orbax-checkpoint-tmp" in str(src) and os.path.basename(str(dst)) == str(die_at):
+  if mode == "before-rename":  # killed after a step is fully written, just before orbax finalizes (renames) it
+    import orbax.checkpoint as ocp
+    temporary = ocp.path.atomicity.AtomicRenameTemporaryPath  # public: orbax's default on a local filesystem
+    finalize = temporary.finalize
+    async def dying_finalize(self, *a, **k):
+      if self.get_final().name == str(die_at):
         os.kill(os.getpid(), signal.SIGKILL)
-      return await rename(src, dst, *a, **k)
-    async_path.rename = dying_rename
+      return await finalize(self, *a, **k)
+    temporary.finalize = dying_finalize
   elif mode == "in-trash":  # killed half-way through deleting an old step (renamed into .trash)
     empty_trash = ck.Checkpointer._empty_trash
     def dying_empty_trash(self):
@@ -326,7 +329,8 @@ WORKER = textwrap.dedent("""
       return empty_trash(self)
     ck.Checkpointer._empty_trash = dying_empty_trash
   elif mode == "after-commit":  # killed after a step is renamed into place, before the oldest step is deleted
-    from orbax.checkpoint._src.path import deleter
+    import orbax.checkpoint as ocp
+    deleter = ocp.path.deleter  # public: the deleter of a CheckpointManager without background deletion
     delete = deleter.StandardCheckpointDeleter.delete
     def dying_delete(self, step):  # step start-1 goes at the save of start+1, step start at that of start+2
       if step >= start:
@@ -350,7 +354,7 @@ def test_sigkill_at_random_moments_leaves_a_checkpoint_that_restores(tmp_path):
   env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "jax_cache"),
              JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
   rng = random.Random(0)
-  last_saved, reported, leftovers, on_disk = 0, [], [], []
+  last_saved, reported, leftovers, on_disk, temporaries = 0, [], [], [], []
   for mode in ["before-rename", "in-trash", "after-commit", "random", "random"]:
     proc = subprocess.Popen([sys.executable, str(script), str(directory), mode], stdout=subprocess.PIPE,
                             stderr=subprocess.DEVNULL, text=True, env=env)
@@ -370,9 +374,10 @@ def test_sigkill_at_random_moments_leaves_a_checkpoint_that_restores(tmp_path):
     reported.append(last_saved)
     leftovers.append(sorted(p for p in os.listdir(directory) if not p.isdigit() and not p.startswith("_") and p != ".lock"))
     on_disk.append(sorted(int(p) for p in os.listdir(directory) if p.isdigit()))
+    temporaries.append([t.get_final().name for t in ocp.path.step.all_temporary_paths(directory)])
   # The deterministic kills did leave a half-finished save, a half-emptied trash and one
   # step too many (committed, the oldest not yet deleted) behind.
-  assert any(".orbax-checkpoint-tmp" in p for p in leftovers[0]), leftovers
+  assert temporaries[0] == [str(reported[0] + 1)], (temporaries, reported)
   assert ".trash" in leftovers[1], leftovers
   assert len(on_disk[2]) == 3 and on_disk[2][-1] == reported[2] + 1, (on_disk, reported)
 
@@ -398,8 +403,7 @@ def test_read_only_reader_never_touches_a_run_in_progress(saved, tmp_path):
   run's unfinished step, its trash or a damaged step; it restores and refuses to save."""
   directory, result, seen = saved
   directory = _copy(directory, tmp_path)
-  unfinished = directory / "15.orbax-checkpoint-tmp-1234"
-  unfinished.mkdir()
+  unfinished = _unfinished_save(directory, 15)
   (unfinished / "partial").write_bytes(b"x")
   before = sorted(os.listdir(directory))
   reader = ck.Checkpointer(directory, read_only=True)
@@ -416,6 +420,20 @@ def test_read_only_reader_never_touches_a_run_in_progress(saved, tmp_path):
   assert sorted(os.listdir(directory)) == before and (unfinished / "partial").exists()
   with pytest.raises(FileNotFoundError, match="no checkpoint directory"):
     ck.Checkpointer(tmp_path / "missing", read_only=True)
+  writer = ck.Checkpointer(directory)  # a writer does remove the unfinished save, and only that
+  assert not unfinished.exists() and writer.all_steps() == [5, 10]
+  assert ocp.path.step.all_temporary_paths(directory) == []
+  writer.close()
+
+
+def _unfinished_save(directory, step) -> pathlib.Path:
+  """The temporary directory of a save of `step` that never finished, made by orbax's own
+  (public) temporary-path class, as a killed save leaves it."""
+  temporary = ocp.path.atomicity.AtomicRenameTemporaryPath.from_final(ocp.path.step.build_step_path(
+    directory, ocp.path.step.standard_name_format(), step))
+  path = pathlib.Path(asyncio.run(temporary.create()))
+  assert ocp.path.step.is_path_temporary(path) and not (directory / str(step)).exists()
+  return path
 
 
 def _flip_digit(path: pathlib.Path, after: bytes) -> None:
@@ -464,7 +482,7 @@ LIVE = textwrap.dedent("""
   from dpp_jax.sweep import make_sweep
   from dpp_jax.train import TrainConfig, make_trainer
   from toy_env import LineWorld
-  from orbax.checkpoint._src.path import async_path
+  import orbax.checkpoint as ocp
 
   directory, go = sys.argv[1], sys.argv[2]
   env = LineWorld()
@@ -473,14 +491,15 @@ LIVE = textwrap.dedent("""
   trainer = make_trainer(env, learner, cfg)
   sweep = make_sweep(HParams(eta=1.0, eta_explore=1.0, gamma=0.9, sigma=0.1, tol=0.05), seeds=[0, 1])
   meta = ck.run_meta(env, learner, cfg, sweep.host_hparams)
-  rename = async_path.rename
-  async def paused_rename(src, dst, *a, **k):  # step 3 is fully written but not renamed yet
-    if ".orbax-checkpoint-tmp" in str(src) and os.path.basename(str(dst)) == "3":
+  temporary = ocp.path.atomicity.AtomicRenameTemporaryPath  # public: orbax's default on a local filesystem
+  finalize = temporary.finalize
+  async def paused_finalize(self, *a, **k):  # step 3 is fully written but not finalized (renamed) yet
+    if self.get_final().name == "3":
       print("paused", flush=True)
       while not os.path.exists(go):
         time.sleep(0.05)
-    return await rename(src, dst, *a, **k)
-  async_path.rename = paused_rename
+    return await finalize(self, *a, **k)
+  temporary.finalize = paused_finalize
   c = ck.Checkpointer(directory, max_to_keep=5)
   state = jax.jit(jax.vmap(trainer.init))(sweep.keys, sweep.hparams)
   ck.train_with_checkpoints(trainer, state, sweep.hparams, 4, 1, c, meta=meta,
@@ -518,7 +537,7 @@ def test_a_second_writer_process_is_refused_and_the_live_run_survives(tmp_path):
       assert line, proc.stderr.read()[-3000:]
       lines.append(line.strip())
     assert lines == ["saved 1", "saved 2", "paused"]
-    unfinished = [p for p in os.listdir(directory) if p.startswith("3.orbax-checkpoint-tmp")]
+    unfinished = [t.get().name for t in ocp.path.step.all_temporary_paths(directory) if t.get_final().name == "3"]
     assert len(unfinished) == 1
     second = subprocess.run([sys.executable, str(second_py), str(directory)], capture_output=True, text=True, timeout=120)
     assert second.returncode == 7, second.stdout + second.stderr[-2000:]
