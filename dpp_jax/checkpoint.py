@@ -5,50 +5,23 @@ iterations (N = `TrainState.iteration`):
 
   DIR/N/state      the TrainState arrays (a sweep's keep their leading [B] axis)
   DIR/N/history    the stacked per-iteration metrics so far, name -> [N] (or [B, N])
-  DIR/N/meta       JSON: the static configuration (algorithm, environment spec,
-                   `TrainConfig`, the learner's config dataclass), the hyperparameters
-                   and any caller extras (seeds, grid, ...): what must agree to resume
-  DIR/N/manifest   JSON: format, step, batch size, the shape, dtype and CRC-32 of every
-                   array, wall-clock seconds per iteration, library versions, and the
-                   CRC-32 of the meta and of the manifest itself
+  DIR/N/meta       JSON: the static configuration, the hyperparameters and caller extras:
+                   what must agree to resume (`run_meta`)
+  DIR/N/manifest   JSON: format, step, batch size, shape, dtype and CRC-32 of every array,
+                   seconds per iteration, versions, CRC-32 of the meta and of itself
   DIR/.lock        held (fcntl.flock) by the one process writing the directory
 
-Resuming (`Checkpointer.restore`) compares the saved meta with the current one before it
-reads any array and names every field that differs; the arrays are restored against an
-abstract target (`abstract_state`: `jax.eval_shape` of `trainer.init`, vmapped for a
-sweep), and each one is checked against its CRC-32, so a damaged checkpoint fails loudly
-instead of resuming from garbage. The meta and the manifest are covered too (CRC-32 of
-their canonical JSON), so a flipped bit in the newest step's meta is reported as damage
-and `fallback=True` goes on to the older steps, instead of reading as "a different
-configuration" (steps written before these checksums are read without them). The one
-static field that may change is
-`train_config.iterations`: it only sizes the sample buffer (T·I·J rows), whose rows past
-`size` are always zeros, so a run can be continued to more (or fewer, not below the
-step) iterations; the buffer is padded or cut to the new capacity.
-
-Crash safety (orbax 0.12.13 on a local filesystem): a step is written into
-`DIR/N.orbax-checkpoint-tmp-*` and renamed to `DIR/N` only when complete, so a process
-killed at any moment leaves the previous steps intact; leftover temporary directories are
-removed when a `Checkpointer` opens the directory. Old steps (beyond `max_to_keep`) are
-first renamed into `DIR/.trash` and then deleted, so a half-deleted step never looks like
-a step; they go only after the new step is in place, so a process killed between the two
-leaves `max_to_keep + 1` steps (all good), and the next save removes the extra one. A step
-that fails to read is moved to `DIR/.corrupt/` when `restore(..., fallback=True)` passes
-over it to an older one.
-
-One writer per directory: a writing `Checkpointer` takes an exclusive `fcntl.flock` on
-`DIR/.lock` before it touches anything (before removing temporaries or the trash) and
-holds it until `close()`, which removes the file (or until its process dies: the kernel
-drops the lock, and the next writer locks the file left behind, so a killed run never
-leaves a stale lock). A second process opening the directory
-for writing gets `CheckpointLockedError` and has changed nothing, so it cannot delete
-the live run's unfinished save. Writers of one directory in the same process share the
-lock (saves are synchronous, so none is half-written when another opens). Readers
-(``read_only=True``) take no lock and never create, clean or delete anything.
-
-Non-finite guard: `save` refuses (`NonFiniteError`) a state whose learner weights hold a
-NaN or Inf; `train_with_checkpoints` by default stops at the first chunk whose metrics
-raise the `nan` flag, without saving it, so the last checkpoint is the last good one.
+docs/checkpoints.md states the guarantees and how each is kept. In short: orbax (0.12,
+through its public API only) writes a step into a temporary directory, renames it into
+place when complete, and lists finished steps only. This module adds what orbax does not
+give: the manifest's CRC-32s, checked on every restore (a damaged step raises
+`CheckpointCorruptError`; `fallback=True` moves it to `DIR/.corrupt/` and tries the next
+older one); the meta comparison before any array is read (`CheckpointMismatchError` names
+each differing field; only `train_config.iterations` may change, padding or cutting the
+sample buffer); the writer lock; the synchronous removal of a killed save's temporaries
+when a writer opens the directory; old steps renamed into `DIR/.trash` (orbax's
+`todelete_subdir`) and deleted only after the new step is in place; and the refusal to
+save non-finite learner weights (`NonFiniteError`).
 """
 
 from __future__ import annotations
@@ -76,7 +49,6 @@ FORMAT = "dpp_jax.checkpoint/1"
 _TRASH = ".trash"
 _CORRUPT = ".corrupt"
 _LOCK = ".lock"
-_TMP_SUFFIX = ".orbax-checkpoint-tmp"  # orbax 0.12: DIR/<step>.orbax-checkpoint-tmp[-<time>]
 # The one meta field allowed to differ on resume (it only sizes the sample buffer).
 _ITERATIONS_FIELD = "train_config.iterations"
 
@@ -459,27 +431,27 @@ class Checkpointer:
     self.read_only = bool(read_only)
     if self.read_only and not os.path.isdir(self._directory):
       raise FileNotFoundError(f"no checkpoint directory {self._directory}")
+    self._name_format = ocp.path.step.standard_name_format()  # DIR/<step>, orbax's default
     options = ocp.CheckpointManagerOptions(
       preservation_policy=ocp.checkpoint_managers.LatestN(max_to_keep),
       enable_async_checkpointing=False,  # save() returns once the step is renamed into place
       todelete_subdir=_TRASH,  # old steps leave the listing by one rename
+      step_name_format=self._name_format,
       create=not self.read_only,
       read_only=self.read_only,
     )
-    if not self.read_only:
-      os.makedirs(self._directory, exist_ok=True)
-      self._lock_key = _acquire_lock(self._directory)  # before anything is touched
-      try:
-        # Leftovers of a killed process, removed before orbax lists the steps (orbax's own
-        # `cleanup_tmp_directories` runs in a background thread; this is synchronous).
-        self._remove_temporaries()
-        self._empty_trash()
-        self._manager = ocp.CheckpointManager(self._directory, options=options)
-      except BaseException:
-        self._release()
-        raise
-    else:
+    if self.read_only:
       self._manager = ocp.CheckpointManager(self._directory, options=options)
+      return
+    os.makedirs(self._directory, exist_ok=True)
+    self._lock_key = _acquire_lock(self._directory)  # before anything is touched
+    try:
+      self._remove_temporaries()  # leftovers of a killed process (see the module docstring)
+      self._empty_trash()
+      self._manager = ocp.CheckpointManager(self._directory, options=options)
+    except BaseException:
+      self._release()
+      raise
 
   @property
   def directory(self) -> str:
@@ -518,19 +490,15 @@ class Checkpointer:
     self.close()
 
   def _remove_temporaries(self):
-    """Deletes `DIR/<step>.orbax-checkpoint-tmp*`: steps whose save never finished."""
-    if not os.path.isdir(self._directory):
-      return
-    for name in os.listdir(self._directory):
-      head, sep, _ = name.partition(_TMP_SUFFIX)
-      if sep and head.isdigit() and os.path.isdir(os.path.join(self._directory, name)):
-        shutil.rmtree(os.path.join(self._directory, name), ignore_errors=True)
+    """Deletes the steps whose save never finished (orbax's temporary directories)."""
+    for tmp in self._ocp.path.step.all_temporary_paths(self._directory):
+      shutil.rmtree(os.fspath(tmp.get()), ignore_errors=True)
 
   def _empty_trash(self):
     shutil.rmtree(os.path.join(self._directory, _TRASH), ignore_errors=True)
 
   def _step_dir(self, step: int) -> str:
-    return os.path.join(self._directory, str(step))
+    return os.fspath(self._ocp.path.step.build_step_path(self._directory, self._name_format, step))
 
   # --------------------------------------------------------------------------- save
 
@@ -596,8 +564,7 @@ class Checkpointer:
     )
     if history:
       items["history"] = ocp.args.StandardSave(history)
-    saved = self._manager.save(step, args=ocp.args.Composite(**items))
-    self._manager.wait_until_finished()
+    saved = self._manager.save(step, args=ocp.args.Composite(**items))  # synchronous: finalized on return
     if not saved:
       raise RuntimeError(f"orbax declined to save step {step} in {self._directory}")
     self._empty_trash()
