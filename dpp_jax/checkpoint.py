@@ -326,6 +326,42 @@ def _json_crc(obj) -> int:
   return zlib.crc32(text.encode()) & 0xFFFFFFFF
 
 
+def _host_metrics(metrics: Mapping, step: int, batch: int | None) -> dict:
+  """name -> NumPy metrics, each checked to cover `step` iterations ([step] or [B, step])."""
+  history = {str(k): np.asarray(jax.device_get(v)) for k, v in dict(metrics).items()}
+  axis = 0 if batch is None else 1
+  for name, v in history.items():
+    if v.ndim <= axis or v.shape[axis] != step or (batch is not None and v.shape[0] != batch):
+      want = f"[{step}]" if batch is None else f"[{batch}, {step}]"
+      raise ValueError(f"metrics[{name!r}] has shape {list(v.shape)}, expected {want}(+...) for step {step}")
+  return history
+
+
+def _seconds_list(seconds, step: int) -> list[float] | None:
+  if seconds is None:
+    return None
+  out = [float(s) for s in np.asarray(seconds, np.float64).reshape(-1)]
+  if len(out) != step:
+    raise ValueError(f"seconds has {len(out)} entries, expected {step}")
+  return out
+
+
+def _manifest(step: int, batch: int | None, host_state, history: dict, seconds, meta_json: dict) -> dict:
+  """The manifest JSON of a step: shapes, dtypes and CRC-32s, covering the meta and itself."""
+  manifest = _jsonable({
+    "format": FORMAT,
+    "step": step,
+    "batch": batch,
+    "arrays": {**_describe("state", host_state), **_describe("history", history)},
+    "seconds": seconds,
+    "versions": _versions(),
+    "time": time.time(),
+    "meta_crc32": _json_crc(meta_json),
+  })
+  manifest["manifest_crc32"] = _json_crc(manifest)
+  return manifest
+
+
 # ----------------------------------------------------------------------------- lock
 
 # realpath of DIR/.lock -> [open lock file, number of Checkpointers using it, pid]
@@ -519,9 +555,17 @@ class Checkpointer:
     """
     if self.read_only:
       raise PermissionError(f"this Checkpointer of {self._directory} is read_only: it does not save")
-    ocp = self._ocp
     step = int(step)
     batch = _batch_size(state)
+    self._check_new_step(step, state)
+    history = _host_metrics(metrics, step, batch)
+    seconds = _seconds_list(seconds, step)
+    meta_json = _jsonable(dict(meta))
+    self._write(step, state, history, meta_json, _manifest(step, batch, jax.device_get(state), history, seconds, meta_json))
+
+  def _check_new_step(self, step: int, state: TrainState) -> None:
+    """Raises unless `state` has done `step` iterations, `step` is after the newest step on
+    disk, and the learner weights are finite."""
     done = state_step(state)
     if done != step:
       raise ValueError(f"step={step} disagrees with the state, which has done {done} iterations")
@@ -533,30 +577,11 @@ class Checkpointer:
       raise NonFiniteError(
         f"not saving step {step}: NaN/Inf in the learner weights of run(s) {bad}; "
         f"the newest checkpoint stays step {latest}", runs=bad, last_saved_step=latest)
-    history = {str(k): np.asarray(jax.device_get(v)) for k, v in dict(metrics).items()}
-    axis = 0 if batch is None else 1
-    for name, v in history.items():
-      if v.ndim <= axis or v.shape[axis] != step or (batch is not None and v.shape[0] != batch):
-        want = f"[{step}]" if batch is None else f"[{batch}, {step}]"
-        raise ValueError(f"metrics[{name!r}] has shape {list(v.shape)}, expected {want}(+...) for step {step}")
-    if seconds is not None:
-      seconds = [float(s) for s in np.asarray(seconds, np.float64).reshape(-1)]
-      if len(seconds) != step:
-        raise ValueError(f"seconds has {len(seconds)} entries, expected {step}")
-    host_state = jax.device_get(state)
-    meta_json = _jsonable(dict(meta))
-    manifest = {
-      "format": FORMAT,
-      "step": step,
-      "batch": batch,
-      "arrays": {**_describe("state", host_state), **_describe("history", history)},
-      "seconds": seconds,
-      "versions": _versions(),
-      "time": time.time(),
-      "meta_crc32": _json_crc(meta_json),
-    }
-    manifest = _jsonable(manifest)
-    manifest["manifest_crc32"] = _json_crc(manifest)
+
+  def _write(self, step: int, state, history: dict, meta_json: dict, manifest: dict) -> None:
+    """One orbax save of the four items (synchronous: the step is in place, and the steps
+    past `max_to_keep` are in the trash, when it returns), then empties the trash."""
+    ocp = self._ocp
     items = dict(
       state=ocp.args.StandardSave(state),
       meta=ocp.args.JsonSave(meta_json),
@@ -564,8 +589,7 @@ class Checkpointer:
     )
     if history:
       items["history"] = ocp.args.StandardSave(history)
-    saved = self._manager.save(step, args=ocp.args.Composite(**items))  # synchronous: finalized on return
-    if not saved:
+    if not self._manager.save(step, args=ocp.args.Composite(**items)):
       raise RuntimeError(f"orbax declined to save step {step} in {self._directory}")
     self._empty_trash()
 
@@ -832,6 +856,7 @@ def _first_nan(chunk: dict, start: int, batched: bool):
   return runs, start + int(np.flatnonzero(flag.any(axis=0))[0])
 
 
+# Over 60 lines only by its docstring (the public reference of the driver); the code is ~25.
 def train_with_checkpoints(
   trainer: Trainer,
   state: TrainState,
@@ -886,53 +911,22 @@ def train_with_checkpoints(
   Returns:
     RunResult(state, metrics [total] (or [B, total]), seconds [total], saved_step).
   """
-  if on_nan not in ("stop", "continue"):
-    raise ValueError(f"on_nan must be 'stop' or 'continue', got {on_nan!r}")
-  chunk = _positive_int("chunk", chunk)
-  total = _positive_int("total_iterations", total_iterations)
-  if checkpointer is not None and meta is None:
-    raise ValueError("meta is required with a checkpointer (build it with run_meta(env, learner, config, hparams))")
-  batch = _batch_size(state)
-  batched = batch is not None
+  chunk, total, start, batched = _check_run_args(trainer, state, total_iterations, chunk, checkpointer, meta, on_nan)
   axis = 1 if batched else 0
-  start = state_step(state)
-  if start > total:
-    raise ValueError(f"the state has done {start} iterations, past total_iterations={total}")
-  if total > trainer.config.iterations:
-    raise ValueError(f"total_iterations={total} exceeds the trainer's TrainConfig.iterations="
-                     f"{trainer.config.iterations}, which sizes the sample buffer")
-  history = {k: np.asarray(v) for k, v in (metrics or {}).items()}
-  for k, v in history.items():
-    if v.ndim <= axis or v.shape[axis] != start:
-      raise ValueError(f"metrics[{k!r}] covers {v.shape[axis] if v.ndim > axis else 0} iterations, the state {start}")
-  if start > 0 and not history and checkpointer is not None:
-    raise ValueError(f"the state has done {start} iterations: pass their metrics (Restored.metrics) so saves cover all")
-  times = [float(s) for s in np.asarray(seconds if seconds is not None else [np.nan] * start, np.float64).reshape(-1)]
-  if len(times) != start:
-    raise ValueError(f"seconds has {len(times)} entries, the state has done {start} iterations")
+  history, times = _prior_history(metrics, seconds, start, axis, need_metrics=checkpointer is not None)
   offset = times[-1] if times and np.isfinite(times[-1]) else 0.0
   saved_step = checkpointer.latest_step() if checkpointer is not None else None
   clock = time.perf_counter()
   done = start
   while done < total:
     n = min(chunk, total - done)
-    state, out = _compiled_chunk(trainer.run, n, batched, donate)(state, hparams)
-    chunk_metrics = {k: np.asarray(v) for k, v in jax.device_get(out).items()}
-    if "invalid_hparams" in chunk_metrics:  # the loop's traced check (hparams_violations)
-      raise_for_violations(chunk_metrics)
+    state, chunk_metrics = _run_chunk(trainer, state, hparams, n, batched, donate)
     elapsed = offset + time.perf_counter() - clock
     history = _concat(history, chunk_metrics, axis)
     times += [elapsed] * n
-    runs, first = _first_nan(chunk_metrics, done, batched)
+    _raise_if_nonfinite(state, chunk_metrics, done, n, batched=batched, on_nan=on_nan, saved_step=saved_step,
+                        history=history, times=times)
     done += n
-    bad_weights = nonfinite_runs(state)
-    if bad_weights or (runs and on_nan == "stop"):
-      what = (f"NaN/Inf in the learner weights of run(s) {bad_weights}" if bad_weights
-              else f"the nan flag rose in run(s) {runs} at iteration {first}")
-      raise NonFiniteError(
-        f"stopped after iteration {done}: {what}; not saved, the newest checkpoint is step {saved_step}",
-        runs=bad_weights or runs, iteration=first, last_saved_step=saved_step,
-        state=state, metrics=history, seconds=np.asarray(times))
     if checkpointer is not None:
       checkpointer.save(done, state, history, meta, seconds=times)
       saved_step = done
@@ -940,6 +934,62 @@ def train_with_checkpoints(
       callback(ProgressInfo(iteration=done, total=total, start=start, elapsed=elapsed, chunk_metrics=chunk_metrics,
                             metrics=history, saved_step=saved_step, state=state))
   return RunResult(state=state, metrics=history, seconds=np.asarray(times, np.float64), saved_step=saved_step)
+
+
+def _check_run_args(trainer, state, total_iterations, chunk, checkpointer, meta, on_nan) -> tuple[int, int, int, bool]:
+  """`train_with_checkpoints`' arguments checked: (chunk, total, start, batched)."""
+  if on_nan not in ("stop", "continue"):
+    raise ValueError(f"on_nan must be 'stop' or 'continue', got {on_nan!r}")
+  chunk = _positive_int("chunk", chunk)
+  total = _positive_int("total_iterations", total_iterations)
+  if checkpointer is not None and meta is None:
+    raise ValueError("meta is required with a checkpointer (build it with run_meta(env, learner, config, hparams))")
+  batched = _batch_size(state) is not None
+  start = state_step(state)
+  if start > total:
+    raise ValueError(f"the state has done {start} iterations, past total_iterations={total}")
+  if total > trainer.config.iterations:
+    raise ValueError(f"total_iterations={total} exceeds the trainer's TrainConfig.iterations="
+                     f"{trainer.config.iterations}, which sizes the sample buffer")
+  return chunk, total, start, batched
+
+
+def _prior_history(metrics, seconds, start: int, axis: int, *, need_metrics: bool) -> tuple[dict, list]:
+  """The metrics and per-iteration seconds of the `start` iterations already done, checked."""
+  history = {k: np.asarray(v) for k, v in (metrics or {}).items()}
+  for k, v in history.items():
+    if v.ndim <= axis or v.shape[axis] != start:
+      raise ValueError(f"metrics[{k!r}] covers {v.shape[axis] if v.ndim > axis else 0} iterations, the state {start}")
+  if start > 0 and not history and need_metrics:
+    raise ValueError(f"the state has done {start} iterations: pass their metrics (Restored.metrics) so saves cover all")
+  times = [float(s) for s in np.asarray(seconds if seconds is not None else [np.nan] * start, np.float64).reshape(-1)]
+  if len(times) != start:
+    raise ValueError(f"seconds has {len(times)} entries, the state has done {start} iterations")
+  return history, times
+
+
+def _run_chunk(trainer: Trainer, state: TrainState, hparams: HParams, n: int, batched: bool, donate: bool):
+  """`n` iterations as one compiled program: (state, NumPy metrics); raises on the
+  `invalid_hparams` mask (the loop's traced `hparams_violations` check)."""
+  state, out = _compiled_chunk(trainer.run, n, batched, donate)(state, hparams)
+  chunk_metrics = {k: np.asarray(v) for k, v in jax.device_get(out).items()}
+  if "invalid_hparams" in chunk_metrics:
+    raise_for_violations(chunk_metrics)
+  return state, chunk_metrics
+
+
+def _raise_if_nonfinite(state, chunk_metrics, done: int, n: int, *, batched, on_nan, saved_step, history, times):
+  """NonFiniteError if the learner weights are non-finite, or (on_nan="stop") the chunk of
+  iterations done..done+n-1 raised the `nan` flag; the error carries the run so far."""
+  runs, first = _first_nan(chunk_metrics, done, batched)
+  bad_weights = nonfinite_runs(state)
+  if bad_weights or (runs and on_nan == "stop"):
+    what = (f"NaN/Inf in the learner weights of run(s) {bad_weights}" if bad_weights
+            else f"the nan flag rose in run(s) {runs} at iteration {first}")
+    raise NonFiniteError(
+      f"stopped after iteration {done + n}: {what}; not saved, the newest checkpoint is step {saved_step}",
+      runs=bad_weights or runs, iteration=first, last_saved_step=saved_step,
+      state=state, metrics=history, seconds=np.asarray(times))
 
 
 def _positive_int(name, value) -> int:
