@@ -18,6 +18,13 @@ One iteration k, as in `dpp_jax.train` (Algorithms 4–6):
   4. a greedy test rollout of J steps from ``env.reset()`` gives ``test_reward`` and
      ``success``.
 
+Structure, as `dpp_jax.train`'s `Loop` and its module functions: `make_host_loop` checks
+the arguments and builds a `HostLoop` (the static pieces: env, learner, config, safety
+stop, float dtype, the jitted `host_act` and `host_fit`); each stage is a function of it
+(`host_init`, `warmup`, `explore` for 1, `host_fit` for 2–3, `greedy_test_rollout` for 4,
+`host_metrics`, `abort`, `run_iteration`, `host_run`, `host_train`), and
+`make_host_trainer` binds them to the loop as a `HostTrainer`.
+
 Same as `dpp_jax.train`: the learners, `TrainConfig`, `TrainState` (so checkpoints of
 either loop restore into the other), the buffer, the metrics keys (the learner's fit
 metrics, ``test_reward``, ``success``, ``explore_reward``, ``nan``, ``iteration``) and
@@ -52,8 +59,9 @@ Conventions:
 
 from __future__ import annotations
 
+import functools
 import time
-from typing import Any, Callable, NamedTuple, Protocol, Sequence
+from typing import Any, Callable, NamedTuple, NoReturn, Protocol, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -104,19 +112,21 @@ class HostLoopError(RuntimeError):
 
 
 class HostTrainer(NamedTuple):
-  """The host loop's pieces.
+  """The host loop's pieces: `make_host_trainer` binds the module's stage functions to
+  one `HostLoop` (``functools.partial``).
 
   Attributes:
-    init: ``(key, hparams) -> TrainState``, as `make_trainer(...).init`.
-    act: jitted ``(learner_state, hparams, obs, key, uniform, greedy) -> int32 []``.
+    init: ``(key, hparams) -> TrainState``, as `make_trainer(...).init` (`host_init`).
+    act: jitted ``(learner_state, hparams, obs, key, uniform, greedy) -> int32 []``
+      (`host_act`).
     fit: jitted ``(state, hparams, batch, next_key) -> (state, metrics)``: buffer append,
-      ``learner.fit`` and ``explore_reward``.
+      ``learner.fit`` and ``explore_reward`` (`host_fit`).
     warmup: ``(state, hparams) -> seconds``: compiles (and runs once, on dummy inputs,
       discarding the results) act and fit, so the first real step does not wait for XLA.
     run_iteration: ``(state, hparams, callback=None) -> (state, metrics)``, one iteration.
     run: ``(state, hparams, num_iterations=None, callback=None) -> (state, metrics)``,
-      metrics stacked as NumPy [n] arrays like `Trainer.run`'s.
-    train: ``(key, hparams, callback=None)``: `init` then T iterations.
+      metrics stacked as NumPy [n] arrays like `Trainer.run`'s (`host_run`).
+    train: ``(key, hparams, callback=None)``: `init` then T iterations (`host_train`).
     config: the `TrainConfig`.
   """
 
@@ -130,7 +140,40 @@ class HostTrainer(NamedTuple):
   config: TrainConfig
 
 
-def _iteration_keys(key, num_rollouts: int, num_steps: int):
+class HostLoop(NamedTuple):
+  """The static pieces of one host loop, as `dpp_jax.train.Loop` is of the compiled one;
+  `make_host_loop` checks the arguments and builds it.
+
+  Attributes:
+    env: the `HostEnv`.
+    spec: ``env.spec`` (checked to be an `EnvSpec` when the loop was built).
+    learner: the `Learner`.
+    config: the static `TrainConfig` (T, I, J, random_first_iteration).
+    safety_stop: called (no arguments) when an iteration is aborted, or None.
+    dtype: the NumPy float dtype of observations and rewards (JAX's default float).
+    act: `host_act` of the learner, jitted: one program for every step and every value
+      of the hyperparameters.
+    fit: `host_fit` of the learner, jitted: one program for every iteration.
+  """
+
+  env: HostEnv
+  spec: EnvSpec
+  learner: Learner
+  config: TrainConfig
+  safety_stop: Callable[[], Any] | None
+  dtype: np.dtype
+  act: Callable[..., jax.Array]
+  fit: Callable[..., tuple[TrainState, dict]]
+
+
+def _rollout_step_keys(rollout_key, num_steps: int):
+  """One rollout's J step keys: `dpp_jax.train.rollout` splits its key into (reset, steps)
+  and the steps key into J."""
+  _, key_steps = jax.random.split(rollout_key)
+  return jax.random.split(key_steps, num_steps)
+
+
+def iteration_keys(key, num_rollouts: int, num_steps: int):
   """The key schedule of `dpp_jax.train`: (next run key, step keys [I, J, 2]).
 
   train.py splits the run key into (next, collect, test), the collect key into I rollout
@@ -138,15 +181,15 @@ def _iteration_keys(key, num_rollouts: int, num_steps: int):
   without a key, and the greedy test rollout needs none.
   """
   key, key_collect, _ = jax.random.split(key, 3)
+  step_keys = functools.partial(_rollout_step_keys, num_steps=num_steps)
+  return key, jax.vmap(step_keys)(jax.random.split(key_collect, num_rollouts))
 
-  def rollout_keys(rollout_key):
-    _, key_steps = jax.random.split(rollout_key)
-    return jax.random.split(key_steps, num_steps)
 
-  return key, jax.vmap(rollout_keys)(jax.random.split(key_collect, num_rollouts))
+_iteration_keys_jit = jax.jit(iteration_keys, static_argnums=(1, 2))
 
 
 def _check_raw_key(key, name: str = "key"):
+  """`key` as a jax.Array, or TypeError unless it is a raw uint32[2] PRNG key."""
   key = jnp.asarray(key) if not isinstance(key, jax.Array) else key
   if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) or key.shape != (2,) or key.dtype != jnp.uint32:
     raise TypeError(f"{name} must be a raw uint32[2] key (jax.random.PRNGKey), got {key.dtype}{list(key.shape)}")
@@ -162,10 +205,233 @@ def _split_step(result, obs_size: int, dtype) -> tuple[np.ndarray, float, bool]:
 
 
 def _as_obs(obs, obs_size: int, dtype) -> np.ndarray:
+  """An observation as a flat [obs_size] array of `dtype`, or ValueError."""
   obs = np.asarray(obs, dtype=dtype).reshape(-1)
   if obs.shape != (obs_size,):
     raise ValueError(f"observation must have spec.obs_size={obs_size} values, got shape {obs.shape}")
   return obs
+
+
+def host_act(learner: Learner, learner_state, hparams: HParams, obs, key, uniform, greedy):
+  """One action, int32 []: argmax Ψ(s, ·) when `greedy`, else a draw from
+  softmax(η_explore·Ψ(s, ·)) (zero logits, i.e. uniform, when `uniform`), exactly as
+  `dpp_jax.train.rollout` picks it (`exploration_logits`, `operators.greedy_action`)."""
+  psi = learner.preferences(learner_state, hparams, obs)
+  logits = exploration_logits(psi, hparams, uniform)
+  sampled = jax.random.categorical(key, logits).astype(jnp.int32)
+  return jnp.where(greedy, operators.greedy_action(psi).astype(jnp.int32), sampled)
+
+
+def host_fit(learner: Learner, state: TrainState, hparams: HParams, batch: Transitions, next_key):
+  """Steps 2–3 (Alg. 4 lines 4–15) for one iteration's batch, as `dpp_jax.train.learn`:
+  buffer append and ``learner.fit``. Returns the state with `next_key` and the iteration
+  count + 1, and the learner's metrics plus ``explore_reward`` (the batch's mean reward)
+  and ``invalid_hparams`` (the same flag as the compiled loop's)."""
+  buffer = buffer_add(state.buffer, batch)
+  learner_state, fit_metrics = learner.fit(state.learner_state, buffer, batch, hparams)
+  metrics = dict(fit_metrics)
+  metrics["explore_reward"] = jnp.mean(batch.reward)
+  metrics["invalid_hparams"] = hparams_violations(hparams)
+  return TrainState(learner_state, buffer, next_key, state.iteration + 1), metrics
+
+
+def make_host_loop(env: HostEnv, learner: Learner, config: TrainConfig,
+                   safety_stop: Callable[[], Any] | None = None) -> HostLoop:
+  """The `HostLoop` of one host environment, learner and static config (arguments as
+  `make_host_trainer`'s; TypeError for a malformed one); jits act and fit."""
+  if not isinstance(config, TrainConfig):
+    raise TypeError(f"config must be a TrainConfig, got {type(config).__name__}")
+  spec = getattr(env, "spec", None)
+  if not isinstance(spec, EnvSpec):
+    raise TypeError(f"env.spec must be a dpp_jax.EnvSpec, got {type(spec).__name__}")
+  for method in ("reset", "step"):
+    if not callable(getattr(env, method, None)):
+      raise TypeError(f"env must have a callable {method}() (dpp_jax.host.HostEnv)")
+  if safety_stop is None:
+    safety_stop = getattr(env, "stop", None)
+  if safety_stop is not None and not callable(safety_stop):
+    raise TypeError("safety_stop must be callable")
+  return HostLoop(env=env, spec=spec, learner=learner, config=config, safety_stop=safety_stop,
+                  dtype=np.dtype(jnp.result_type(float)), act=jax.jit(functools.partial(host_act, learner)),
+                  fit=jax.jit(functools.partial(host_fit, learner)))
+
+
+def host_init(loop: HostLoop, key, hparams: HParams) -> TrainState:
+  """As `make_trainer(...).init`: the same learner state, empty buffer and run key."""
+  return initial_state(loop.learner, _check_raw_key(key), hparams, loop.config.buffer_capacity, loop.spec.obs_size)
+
+
+def warmup(loop: HostLoop, state: TrainState, hparams: HParams) -> float:
+  """Compiles act (sampling and greedy), fit and the key schedule before the environment
+  moves, running each once on dummy inputs (results discarded); returns the seconds."""
+  start = time.perf_counter()
+  hparams = _as_arrays(hparams)
+  obs = np.zeros((loop.spec.obs_size,), loop.dtype)
+  key = np.zeros((2,), np.uint32)
+  for greedy in (False, True):
+    jax.block_until_ready(loop.act(state.learner_state, hparams, obs, key, False, greedy))
+  n = loop.config.samples_per_iteration
+  obs_rows = np.zeros((n, loop.spec.obs_size), loop.dtype)
+  batch = Transitions(obs_rows, np.zeros((n,), np.int32), np.zeros((n,), loop.dtype), obs_rows)
+  next_key, _ = _iteration_keys_jit(_check_raw_key(state.key, "state.key"), loop.config.rollouts, loop.config.steps)
+  jax.block_until_ready(loop.fit(state, hparams, batch, next_key))
+  return time.perf_counter() - start
+
+
+def choose_action(loop: HostLoop, learner_state, hparams: HParams, obs, key, uniform: bool, greedy: bool) -> int:
+  """`loop.act` as a Python int, checked to lie in [0, A) (ValueError otherwise)."""
+  action = int(loop.act(learner_state, hparams, obs, key, uniform, greedy))
+  num_actions = loop.spec.num_actions
+  if not 0 <= action < num_actions:  # a NaN Ψ can make argmax/categorical misbehave
+    raise ValueError(f"act returned action {action} outside [0, {num_actions})")
+  return action
+
+
+def explore(loop: HostLoop, learner_state, hparams: HParams, step_keys: np.ndarray, uniform: bool,
+            where: dict) -> Transitions:
+  """Step 1 on the host: I rollouts of J steps, each from ``env.reset()``, with the step
+  keys [I, J, 2] of `iteration_keys`; rows in rollout-major order, as train.py's.
+
+  A ``done`` step is recorded (its next_obs is the final observation) and the episode
+  restarts from ``env.reset()``, so the batch always has I·J rows. `where` (the context
+  `abort` reports) is updated in place with the rollout and step being run.
+  """
+  env, obs_size, dtype = loop.env, loop.spec.obs_size, loop.dtype
+  num_rollouts, num_steps = loop.config.rollouts, loop.config.steps
+  n = num_rollouts * num_steps
+  obs_buf = np.zeros((n, obs_size), dtype)
+  next_buf = np.zeros((n, obs_size), dtype)
+  action_buf = np.zeros((n,), np.int32)
+  reward_buf = np.zeros((n,), dtype)
+  for i in range(num_rollouts):
+    where.update(rollout=i, step=None)
+    obs = _as_obs(env.reset(), obs_size, dtype)
+    for j in range(num_steps):
+      where["step"] = j
+      action = choose_action(loop, learner_state, hparams, obs, step_keys[i, j], uniform, False)
+      next_obs, reward, done = _split_step(env.step(action), obs_size, dtype)
+      row = i * num_steps + j
+      obs_buf[row], action_buf[row], reward_buf[row], next_buf[row] = obs, action, reward, next_obs
+      obs = _as_obs(env.reset(), obs_size, dtype) if done and j + 1 < num_steps else next_obs
+  return Transitions(obs_buf, action_buf, reward_buf, next_buf)
+
+
+def host_test_score(rewards: Sequence[float], metric: str, dtype):
+  """The test reward from the test rollout's rewards (J of them, fewer when it ended
+  early), as `dpp_jax.train.test_score` defines it: the last reward (``"last"``) or their
+  sum (``"sum"``), a NumPy scalar of `dtype`.
+
+  NumPy rather than a call of `test_score` (jnp.sum): NumPy's pairwise sum and XLA's
+  reduction add float32 rewards in different orders, which would change the host loop's
+  ``"sum"`` test rewards in their last bits.
+  """
+  rewards = np.asarray(rewards, dtype)
+  return rewards[-1] if metric == "last" else np.sum(rewards, dtype=dtype)
+
+
+def greedy_test_rollout(loop: HostLoop, learner_state, hparams: HParams, where: dict):
+  """Step 4 on the host: the greedy rollout of J steps from ``env.reset()``, stopped at
+  its first ``done``; returns its `host_test_score`. Updates `where` as `explore` does."""
+  where.update(rollout=None, step=None)
+  obs = _as_obs(loop.env.reset(), loop.spec.obs_size, loop.dtype)
+  no_key = np.zeros((2,), np.uint32)  # greedy: the key is not used
+  rewards = []
+  for j in range(loop.config.steps):
+    where["step"] = j
+    action = choose_action(loop, learner_state, hparams, obs, no_key, False, True)
+    obs, reward, done = _split_step(loop.env.step(action), loop.spec.obs_size, loop.dtype)
+    rewards.append(reward)
+    if done:
+      break
+  return host_test_score(rewards, loop.spec.test_metric, loop.dtype)
+
+
+def host_metrics(fit_metrics: dict, test_reward, spec: EnvSpec, iteration: int, dtype) -> dict:
+  """One iteration's metrics as NumPy arrays, the keys of `dpp_jax.train.iteration_metrics`
+  (plus ``invalid_hparams``): `host_fit`'s, fetched from the device, then ``test_reward``,
+  ``success`` (test reward > ``spec.success_threshold``), ``nan`` (the learner's flag or a
+  non-finite test reward) and ``iteration``. Computed here in NumPy, not by
+  `iteration_metrics`: the test rollout runs on the host after the jitted fit, which has
+  already taken ``explore_reward`` (`HostTrainer.fit` returns it)."""
+  metrics = {name: np.asarray(value) for name, value in jax.device_get(fit_metrics).items()}
+  metrics["test_reward"] = np.asarray(test_reward, dtype)
+  metrics["success"] = np.asarray(test_reward > spec.success_threshold)
+  metrics["nan"] = np.logical_or(metrics.get("nan", False), ~np.isfinite(test_reward))
+  metrics["iteration"] = np.asarray(iteration, np.int32)
+  return metrics
+
+
+def abort_message(k: int, where: dict, error: BaseException) -> str:
+  """Where iteration k failed, with what, and that it was discarded."""
+  phase, i, j = where["phase"], where.get("rollout"), where.get("step")
+  at = f"iteration {k}, {phase}"
+  at += (f" rollout {i}" if i is not None else "") + (f" step {j}" if j is not None else "")
+  return (
+    f"host loop aborted at {at}: {type(error).__name__}: {error}. The iteration was discarded; "
+    f"the state from before it is kept (HostLoopError.state, iteration {k})"
+  )
+
+
+def abort(loop: HostLoop, state: TrainState, k: int, where: dict, error: BaseException) -> NoReturn:
+  """The safety stop, then the error with its context (module docstring): an `Exception`
+  as a `HostLoopError` (``from`` it) holding `state`; KeyboardInterrupt and SystemExit as
+  they are, the `abort_message` added as a note."""
+  message = abort_message(k, where, error)
+  if loop.safety_stop is not None:
+    try:
+      loop.safety_stop()
+    except Exception as stop_error:  # noqa: BLE001 - report, keep the original error
+      message += f"; the safety stop itself raised {type(stop_error).__name__}: {stop_error}"
+  if not isinstance(error, Exception):  # KeyboardInterrupt, SystemExit: keep their type
+    error.add_note(message)
+    raise error
+  raise HostLoopError(message, state=state, iteration=k, phase=where["phase"], rollout=where.get("rollout"),
+                      step=where.get("step")) from error
+
+
+def run_iteration(loop: HostLoop, state: TrainState, hparams: HParams, callback: Callback | None = None):
+  """One iteration (collect → fit → greedy test); atomic on failure (module docstring).
+  Hands the new state and metrics to `callback(k, state, metrics)`, then returns them."""
+  config = loop.config
+  k = int(state.iteration)
+  if k >= config.iterations:
+    raise ValueError(
+      f"state.iteration={k}: the buffer holds config.iterations={config.iterations} iterations of samples"
+    )
+  hparams = _as_arrays(hparams)
+  run_key = _check_raw_key(state.key, "state.key")
+  where = {"phase": "explore"}
+  try:
+    next_key, step_keys = _iteration_keys_jit(run_key, config.rollouts, config.steps)
+    uniform = bool(config.random_first_iteration and k == 0)
+    batch = explore(loop, state.learner_state, hparams, np.asarray(step_keys), uniform, where)
+    where.update(phase="fit", rollout=None, step=None)
+    new_state, fit_metrics = loop.fit(state, hparams, batch, next_key)
+    where["phase"] = "test"
+    test_reward = greedy_test_rollout(loop, new_state.learner_state, hparams, where)
+  except BaseException as error:  # noqa: BLE001 - re-raised by abort
+    abort(loop, state, k, where, error)
+  metrics = host_metrics(fit_metrics, test_reward, loop.spec, k, loop.dtype)
+  if callback is not None:
+    callback(k, new_state, metrics)
+  return new_state, metrics
+
+
+def host_run(loop: HostLoop, state: TrainState, hparams: HParams, num_iterations: int | None = None,
+             callback: Callback | None = None):
+  """`num_iterations` more iterations (default: up to T). Metrics are [n] NumPy arrays."""
+  if num_iterations is None:
+    num_iterations = loop.config.iterations - int(state.iteration)
+  rows = []
+  for _ in range(num_iterations):
+    state, metrics = run_iteration(loop, state, hparams, callback)
+    rows.append(metrics)
+  return state, _stack(rows)
+
+
+def host_train(loop: HostLoop, key, hparams: HParams, callback: Callback | None = None):
+  """A whole run: `host_init` then T iterations."""
+  return host_run(loop, host_init(loop, key, hparams), hparams, loop.config.iterations, callback)
 
 
 def make_host_trainer(
@@ -185,170 +451,12 @@ def make_host_trainer(
       exception propagates; default ``env.stop`` if the env has one.
 
   Returns:
-    A `HostTrainer`.
+    A `HostTrainer`: the stage functions bound to `make_host_loop`'s `HostLoop`.
   """
-  if not isinstance(config, TrainConfig):
-    raise TypeError(f"config must be a TrainConfig, got {type(config).__name__}")
-  spec = getattr(env, "spec", None)
-  if not isinstance(spec, EnvSpec):
-    raise TypeError(f"env.spec must be a dpp_jax.EnvSpec, got {type(spec).__name__}")
-  for method in ("reset", "step"):
-    if not callable(getattr(env, method, None)):
-      raise TypeError(f"env must have a callable {method}() (dpp_jax.host.HostEnv)")
-  if safety_stop is None:
-    safety_stop = getattr(env, "stop", None)
-  if safety_stop is not None and not callable(safety_stop):
-    raise TypeError("safety_stop must be callable")
-  num_rollouts, num_steps = config.rollouts, config.steps
-  dtype = np.dtype(jnp.result_type(float))
-  num_actions = spec.num_actions
-
-  def init(key, hparams: HParams) -> TrainState:
-    """As `make_trainer(...).init`: the same learner state, empty buffer and run key."""
-    return initial_state(learner, _check_raw_key(key), hparams, config.buffer_capacity, spec.obs_size)
-
-  @jax.jit
-  def act(learner_state, hparams: HParams, obs, key, uniform, greedy):
-    """One action: greedy argmax Ψ, or a draw from softmax(η_explore·Ψ) (zero logits,
-    i.e. uniform, when `uniform`), exactly as `dpp_jax.train.rollout` picks it."""
-    psi = learner.preferences(learner_state, hparams, obs)
-    logits = exploration_logits(psi, hparams, uniform)
-    sampled = jax.random.categorical(key, logits).astype(jnp.int32)
-    return jnp.where(greedy, operators.greedy_action(psi).astype(jnp.int32), sampled)
-
-  @jax.jit
-  def fit(state: TrainState, hparams: HParams, batch: Transitions, next_key):
-    """Buffer append + learner fit (Alg. 4 lines 4–15) for one iteration's batch."""
-    buffer = buffer_add(state.buffer, batch)
-    learner_state, fit_metrics = learner.fit(state.learner_state, buffer, batch, hparams)
-    metrics = dict(fit_metrics)
-    metrics["explore_reward"] = jnp.mean(batch.reward)
-    metrics["invalid_hparams"] = hparams_violations(hparams)  # the same flag as dpp_jax.train
-    return TrainState(learner_state, buffer, next_key, state.iteration + 1), metrics
-
-  iteration_keys = jax.jit(_iteration_keys, static_argnums=(1, 2))
-
-  def warmup(state: TrainState, hparams: HParams) -> float:
-    """Compiles act, fit and the key schedule before the environment moves."""
-    start = time.perf_counter()
-    hparams = _as_arrays(hparams)
-    obs = np.zeros((spec.obs_size,), dtype)
-    key = np.zeros((2,), np.uint32)
-    for greedy in (False, True):
-      jax.block_until_ready(act(state.learner_state, hparams, obs, key, False, greedy))
-    n = config.samples_per_iteration
-    obs_rows = np.zeros((n, spec.obs_size), dtype)
-    batch = Transitions(obs_rows, np.zeros((n,), np.int32), np.zeros((n,), dtype), obs_rows)
-    next_key, _ = iteration_keys(_check_raw_key(state.key, "state.key"), num_rollouts, num_steps)
-    jax.block_until_ready(fit(state, hparams, batch, next_key))
-    return time.perf_counter() - start
-
-  def choose(learner_state, hparams, obs, key, uniform, greedy) -> int:
-    action = int(act(learner_state, hparams, obs, key, uniform, greedy))
-    if not 0 <= action < num_actions:  # a NaN Ψ can make argmax/categorical misbehave
-      raise ValueError(f"act returned action {action} outside [0, {num_actions})")
-    return action
-
-  def explore(learner_state, hparams, step_keys: np.ndarray, uniform: bool, where: dict) -> Transitions:
-    """I rollouts of J steps on the host; rows in rollout-major order, as train.py."""
-    n = num_rollouts * num_steps
-    obs_buf = np.zeros((n, spec.obs_size), dtype)
-    next_buf = np.zeros((n, spec.obs_size), dtype)
-    action_buf = np.zeros((n,), np.int32)
-    reward_buf = np.zeros((n,), dtype)
-    for i in range(num_rollouts):
-      where.update(rollout=i, step=None)
-      obs = _as_obs(env.reset(), spec.obs_size, dtype)
-      for j in range(num_steps):
-        where["step"] = j
-        action = choose(learner_state, hparams, obs, step_keys[i, j], uniform, False)
-        next_obs, reward, done = _split_step(env.step(action), spec.obs_size, dtype)
-        row = i * num_steps + j
-        obs_buf[row], action_buf[row], reward_buf[row], next_buf[row] = obs, action, reward, next_obs
-        obs = _as_obs(env.reset(), spec.obs_size, dtype) if done and j + 1 < num_steps else next_obs
-    return Transitions(obs_buf, action_buf, reward_buf, next_buf)
-
-  def test(learner_state, hparams, where: dict) -> float:
-    """The greedy test rollout; stops at the first `done`."""
-    where.update(rollout=None, step=None)
-    obs = _as_obs(env.reset(), spec.obs_size, dtype)
-    no_key = np.zeros((2,), np.uint32)  # greedy: the key is not used
-    rewards = []
-    for j in range(num_steps):
-      where["step"] = j
-      action = choose(learner_state, hparams, obs, no_key, False, True)
-      obs, reward, done = _split_step(env.step(action), spec.obs_size, dtype)
-      rewards.append(reward)
-      if done:
-        break
-    rewards = np.asarray(rewards, dtype)
-    return rewards[-1] if spec.test_metric == "last" else np.sum(rewards, dtype=dtype)
-
-  def abort(state: TrainState, k: int, where: dict, error: BaseException):
-    """Safety stop, then the error with its context (see the module docstring)."""
-    phase, i, j = where["phase"], where.get("rollout"), where.get("step")
-    at = f"iteration {k}, {phase}"
-    at += (f" rollout {i}" if i is not None else "") + (f" step {j}" if j is not None else "")
-    message = (
-      f"host loop aborted at {at}: {type(error).__name__}: {error}. The iteration was discarded; "
-      f"the state from before it is kept (HostLoopError.state, iteration {k})"
-    )
-    if safety_stop is not None:
-      try:
-        safety_stop()
-      except Exception as stop_error:  # noqa: BLE001 - report, keep the original error
-        message += f"; the safety stop itself raised {type(stop_error).__name__}: {stop_error}"
-    if not isinstance(error, Exception):  # KeyboardInterrupt, SystemExit: keep their type
-      error.add_note(message)
-      raise error
-    raise HostLoopError(message, state=state, iteration=k, phase=phase, rollout=i, step=j) from error
-
-  def run_iteration(state: TrainState, hparams: HParams, callback: Callback | None = None):
-    """One iteration (collect → fit → greedy test); atomic on failure (module docstring)."""
-    k = int(state.iteration)
-    if k >= config.iterations:
-      raise ValueError(
-        f"state.iteration={k}: the buffer holds config.iterations={config.iterations} iterations of samples"
-      )
-    hparams = _as_arrays(hparams)
-    run_key = _check_raw_key(state.key, "state.key")
-    where = {"phase": "explore"}
-    try:
-      next_key, step_keys = iteration_keys(run_key, num_rollouts, num_steps)
-      uniform = bool(config.random_first_iteration and k == 0)
-      batch = explore(state.learner_state, hparams, np.asarray(step_keys), uniform, where)
-      where.update(phase="fit", rollout=None, step=None)
-      new_state, fit_metrics = fit(state, hparams, batch, next_key)
-      where["phase"] = "test"
-      test_reward = test(new_state.learner_state, hparams, where)
-    except BaseException as error:  # noqa: BLE001 - re-raised by abort
-      abort(state, k, where, error)
-    metrics = {name: np.asarray(value) for name, value in jax.device_get(fit_metrics).items()}
-    metrics["test_reward"] = np.asarray(test_reward, dtype)
-    metrics["success"] = np.asarray(test_reward > spec.success_threshold)
-    metrics["nan"] = np.logical_or(metrics.get("nan", False), ~np.isfinite(test_reward))
-    metrics["iteration"] = np.asarray(k, np.int32)
-    if callback is not None:
-      callback(k, new_state, metrics)
-    return new_state, metrics
-
-  def run(state: TrainState, hparams: HParams, num_iterations: int | None = None, callback: Callback | None = None):
-    """`num_iterations` more iterations (default: up to T). Metrics are [n] NumPy arrays."""
-    if num_iterations is None:
-      num_iterations = config.iterations - int(state.iteration)
-    rows = []
-    for _ in range(num_iterations):
-      state, metrics = run_iteration(state, hparams, callback)
-      rows.append(metrics)
-    return state, _stack(rows)
-
-  def train(key, hparams: HParams, callback: Callback | None = None):
-    """A whole run: `init` then T iterations."""
-    return run(init(key, hparams), hparams, config.iterations, callback)
-
-  return HostTrainer(
-    init=init, act=act, fit=fit, warmup=warmup, run_iteration=run_iteration, run=run, train=train, config=config
-  )
+  loop = make_host_loop(env, learner, config, safety_stop)
+  return HostTrainer(init=functools.partial(host_init, loop), act=loop.act, fit=loop.fit,
+                     warmup=functools.partial(warmup, loop), run_iteration=functools.partial(run_iteration, loop),
+                     run=functools.partial(host_run, loop), train=functools.partial(host_train, loop), config=config)
 
 
 def _as_arrays(hparams: HParams) -> HParams:
@@ -359,6 +467,7 @@ def _as_arrays(hparams: HParams) -> HParams:
 
 
 def _stack(rows: Sequence[dict]) -> dict:
+  """Per-iteration metric dicts stacked into one dict of [n] arrays ({} for none)."""
   if not rows:
     return {}
   return {name: np.stack([row[name] for row in rows]) for name in rows[0]}
@@ -409,33 +518,9 @@ class GymnasiumHostEnv:
     if not isinstance(obs_space, spaces.Box):
       raise TypeError(f"env.observation_space must be a gymnasium Box, got {type(obs_space).__name__}")
     obs_size = int(np.prod(obs_space.shape))
-    if isinstance(act_space, spaces.Discrete):
-      n = int(act_space.n)
-      table = np.eye(n) if action_table is None else np.asarray(action_table, np.float64)
-      if table.ndim != 2 or table.shape[0] != n:
-        raise ValueError(f"action_table must be [{n}, d_a] for Discrete({n}), got shape {table.shape}")
-      self._start = int(act_space.start)
-      self._commands = None
-    elif isinstance(act_space, spaces.Box):
-      if action_table is None:
-        raise ValueError("action_table is required for a Box action space: [A, prod(shape)] actions to choose from")
-      table = np.asarray(action_table, np.float64)
-      width = int(np.prod(act_space.shape))
-      if table.ndim != 2 or table.shape[0] < 1 or table.shape[1] != width:
-        raise ValueError(
-          f"action_table must be [A, {width}] for a Box{act_space.shape} action space, got shape {table.shape}"
-        )
-      commands = table.reshape((-1,) + act_space.shape).astype(act_space.dtype)
-      for a, command in enumerate(commands):
-        if not act_space.contains(command):
-          raise ValueError(f"action_table row {a} = {table[a]} lies outside the action space {act_space}")
-      self._start, self._commands = 0, commands
-    else:
-      raise TypeError(f"env.action_space must be Discrete or Box, got {type(act_space).__name__}")
+    table, self._start, self._commands = _gymnasium_actions(act_space, action_table)
     if obs_scale is None:
-      low, high = np.asarray(obs_space.low, np.float64).ravel(), np.asarray(obs_space.high, np.float64).ravel()
-      bounded = np.isfinite(low) & np.isfinite(high) & (np.abs(low) < 1e6) & (np.abs(high) < 1e6) & (high > low)
-      obs_scale = np.where(bounded, (high - low) / 2, 1.0)
+      obs_scale = _default_obs_scale(obs_space)
     gym_spec = getattr(env, "spec", None)
     if horizon is None:
       horizon = getattr(gym_spec, "max_episode_steps", None) or 200
@@ -472,3 +557,41 @@ class GymnasiumHostEnv:
 
   def close(self) -> None:
     self.env.close()
+
+
+def _gymnasium_actions(act_space, action_table):
+  """(action table [A, d_a], start, commands) for a Gymnasium action space (see
+  `GymnasiumHostEnv`): a ``Discrete(n)`` sends ``start + a`` (commands None), its table
+  default one-hot; a ``Box`` sends ``commands[a]``, row a of the required table reshaped
+  to the space's shape and dtype, each row checked to lie in the space."""
+  from gymnasium import spaces  # optional dependency: only this adapter needs it
+
+  if isinstance(act_space, spaces.Discrete):
+    n = int(act_space.n)
+    table = np.eye(n) if action_table is None else np.asarray(action_table, np.float64)
+    if table.ndim != 2 or table.shape[0] != n:
+      raise ValueError(f"action_table must be [{n}, d_a] for Discrete({n}), got shape {table.shape}")
+    return table, int(act_space.start), None
+  if not isinstance(act_space, spaces.Box):
+    raise TypeError(f"env.action_space must be Discrete or Box, got {type(act_space).__name__}")
+  if action_table is None:
+    raise ValueError("action_table is required for a Box action space: [A, prod(shape)] actions to choose from")
+  table = np.asarray(action_table, np.float64)
+  width = int(np.prod(act_space.shape))
+  if table.ndim != 2 or table.shape[0] < 1 or table.shape[1] != width:
+    raise ValueError(
+      f"action_table must be [A, {width}] for a Box{act_space.shape} action space, got shape {table.shape}"
+    )
+  commands = table.reshape((-1,) + act_space.shape).astype(act_space.dtype)
+  for a, command in enumerate(commands):
+    if not act_space.contains(command):
+      raise ValueError(f"action_table row {a} = {table[a]} lies outside the action space {act_space}")
+  return table, 0, commands
+
+
+def _default_obs_scale(obs_space) -> np.ndarray:
+  """[d_s] half the range of each bounded dimension of a Box observation space (finite
+  bounds, |bound| < 1e6, high > low), 1 for the others."""
+  low, high = np.asarray(obs_space.low, np.float64).ravel(), np.asarray(obs_space.high, np.float64).ravel()
+  bounded = np.isfinite(low) & np.isfinite(high) & (np.abs(low) < 1e6) & (np.abs(high) < 1e6) & (high > low)
+  return np.where(bounded, (high - low) / 2, 1.0)
