@@ -7,6 +7,7 @@ one and MuJoCo C within 1e-5, tests/test_reacher.py). Gymnasium's CartPole-v1 sh
 adapter, early termination and learning; Pendulum-v1 the Box action table.
 """
 
+import dataclasses
 import functools
 
 import gymnasium as gym
@@ -15,11 +16,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from dpp_jax import host as H
+from dpp_jax.buffer import Transitions
 from dpp_jax.hparams import HParams
 from dpp_jax.host import GymnasiumHostEnv, HostLoopError, make_host_trainer
 from dpp_jax.learners import kdpp
 from dpp_jax.learners.base import Learner
-from dpp_jax.train import TrainConfig, make_trainer
+from dpp_jax.train import TrainConfig, collect_rollouts, make_loop, make_trainer
+from dpp_jax.train import test_score as train_test_score
 from envs_mjx import Reacher
 from envs_mjx.host_reacher import MujocoReacherHostEnv
 from toy_env import LineWorld
@@ -282,3 +286,188 @@ def test_exception_mid_rollout_leaves_the_last_checkpoint_intact(line, tmp_path)
   for got, want in zip(jax.tree.leaves(restored.state), jax.tree.leaves(info.value.state)):
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
   checkpointer.close()
+
+
+# The stage functions of the host loop (dpp_jax.host's module functions over a HostLoop).
+
+
+class EpisodicLineWorld(HostLineWorld):
+  """The line world as an episodic task: ``done`` every `episode` steps after a reset;
+  counts resets and records the rewards it hands out."""
+
+  def __init__(self, episode):
+    super().__init__()
+    self.episode, self.resets, self.rewards = episode, 0, []
+
+  def reset(self):
+    self.resets, self.t = self.resets + 1, 0
+    return super().reset()
+
+  def step(self, action):
+    obs, reward = super().step(action)
+    self.t += 1
+    self.rewards.append(reward)
+    return obs, reward, self.t == self.episode
+
+
+@pytest.fixture(scope="module")
+def episodic():
+  """A HostLoop on the episodic line world (episodes of 4 steps, rollouts of 10)."""
+  env = EpisodicLineWorld(episode=4)
+  learner = kdpp(env.spec, capacity=64, prior="zero")
+  return H.make_host_loop(env, learner, TrainConfig(iterations=3, rollouts=2, steps=10)), learner
+
+
+def test_iteration_keys_are_the_compiled_loops_exploration_keys():
+  """The step keys draw exactly the actions `dpp_jax.train.collect_rollouts` draws from
+  the same run key (uniform in iteration 0), and the next run key is train.py's."""
+  cfg = TrainConfig(iterations=2, rollouts=3, steps=7)
+  env = LineWorld()
+  learner = kdpp(env.spec, capacity=16)
+  key = jax.random.PRNGKey(11)
+  next_key, step_keys = H.iteration_keys(key, cfg.rollouts, cfg.steps)
+  assert step_keys.shape == (cfg.rollouts, cfg.steps, 2)
+  key_next, key_collect, _ = jax.random.split(key, 3)  # dpp_jax.train.learn's split
+  np.testing.assert_array_equal(next_key, key_next)
+  loop = make_loop(env, learner, cfg)
+  learner_state = learner.init(jax.random.PRNGKey(0), HP.as_arrays())
+  batch = jax.jit(lambda k: collect_rollouts(loop, learner_state, HP.as_arrays(), k, 0))(key_collect)
+  uniform = jax.vmap(lambda k: jax.random.categorical(k, jnp.zeros(env.spec.num_actions)))
+  np.testing.assert_array_equal(uniform(step_keys.reshape(-1, 2)), batch.action)
+
+
+def test_host_act_picks_actions_as_the_compiled_loop(line):
+  """greedy: argmax Ψ whatever the key and `uniform`; else a draw from
+  softmax(η_explore·Ψ), or from zero logits when `uniform`."""
+  env, host, learner, _ = line
+  hp = HP.as_arrays()._replace(eta_explore=jnp.asarray(3.0, jnp.float32))
+  state, _ = host.run(host.init(jax.random.PRNGKey(4), HP), HP, 2)  # a Ψ that is not flat
+  seen = set()
+  for x in np.linspace(-1.0, 1.0, 5, dtype=np.float32):
+    obs = np.array([x])
+    psi = learner.preferences(state.learner_state, hp, obs)
+    for i in range(6):
+      k = jax.random.PRNGKey(i)
+      for uniform in (False, True):
+        assert int(host.act(state.learner_state, hp, obs, k, uniform, True)) == int(jnp.argmax(psi))
+      drawn = int(host.act(state.learner_state, hp, obs, k, False, False))
+      assert drawn == int(jax.random.categorical(k, 3.0 * psi))
+      assert int(host.act(state.learner_state, hp, obs, k, True, False)) == int(jax.random.categorical(k, 0 * psi))
+      seen.add(drawn)
+  assert len(seen) > 1  # the draws are not all the greedy action
+
+
+def test_host_fit_appends_the_batch_and_advances_the_state(line):
+  env, host, _, _ = line
+  n = CFG.samples_per_iteration
+  rng = np.random.default_rng(0)
+  obs = rng.uniform(-1, 1, (n, 1)).astype(np.float32)
+  batch = Transitions(obs, rng.integers(0, 3, n).astype(np.int32), rng.normal(size=n).astype(np.float32),
+                      np.clip(obs + 0.1, -1, 1))
+  state = host.init(jax.random.PRNGKey(0), HP)
+  next_key = jax.random.PRNGKey(99)
+  new, metrics = host.fit(state, HP.as_arrays(), batch, next_key)
+  assert int(new.iteration) == 1 and int(new.buffer.size) == n
+  np.testing.assert_array_equal(new.key, next_key)
+  for got, want in zip(new.buffer.data, batch):
+    np.testing.assert_array_equal(np.asarray(got)[:n], want)
+  assert not np.asarray(new.buffer.data.obs)[n:].any()  # the rest of the buffer is untouched
+  np.testing.assert_allclose(metrics["explore_reward"], batch.reward.mean(), rtol=1e-6)
+  assert not bool(metrics["invalid_hparams"])
+  _, bad = host.fit(state, HP.as_arrays()._replace(gamma=jnp.asarray(1.5, jnp.float32)), batch, next_key)
+  assert bool(bad["invalid_hparams"])  # γ > 1 is flagged, as in the compiled loop
+
+
+def test_explore_restarts_episodes_and_keeps_every_sample(episodic):
+  """done every 4 steps: the batch still has I·J rows; the row after an episode's end
+  starts from env.reset(), every other row continues from the previous next_obs."""
+  loop, _ = episodic
+  env, cfg = loop.env, loop.config
+  state = H.host_init(loop, jax.random.PRNGKey(0), HP)
+  _, step_keys = H.iteration_keys(state.key, cfg.rollouts, cfg.steps)
+  env.resets, where = 0, {}
+  batch = H.explore(loop, state.learner_state, HP.as_arrays(), np.asarray(step_keys), True, where)
+  assert batch.obs.shape == (cfg.samples_per_iteration, 1) and batch.action.dtype == np.int32
+  assert where == {"rollout": cfg.rollouts - 1, "step": cfg.steps - 1}
+  assert env.resets == cfg.rollouts * 3  # each rollout: its start and after steps 4 and 8 (not after 10)
+  start = np.float32(-0.8)
+  for i in range(cfg.rollouts):
+    rows = slice(i * cfg.steps, (i + 1) * cfg.steps)
+    obs, next_obs = batch.obs[rows, 0], batch.next_obs[rows, 0]
+    for j in range(cfg.steps):
+      want = start if j % 4 == 0 else next_obs[j - 1]
+      assert obs[j] == want, (i, j)
+  np.testing.assert_array_equal(batch.reward, np.asarray(env.rewards[-cfg.samples_per_iteration:], np.float32))
+
+
+def test_greedy_test_rollout_stops_at_done_and_scores_by_the_metric(episodic):
+  loop, _ = episodic
+  env = loop.env
+  state = H.host_init(loop, jax.random.PRNGKey(0), HP)
+  for metric in ("last", "sum"):
+    spec_loop = loop._replace(spec=dataclasses.replace(loop.spec, test_metric=metric))
+    env.rewards, where = [], {}
+    score = H.greedy_test_rollout(spec_loop, state.learner_state, HP.as_arrays(), where)
+    assert len(env.rewards) == env.episode and where == {"rollout": None, "step": env.episode - 1}
+    rewards = np.asarray(env.rewards, np.float32)
+    assert score.dtype == np.float32
+    assert score == (rewards[-1] if metric == "last" else rewards.sum(dtype=np.float32))
+
+
+def test_host_test_score_is_train_test_score_in_numpy():
+  rewards = [np.float32(0.1) * k for k in range(1, 40)]
+  for metric in ("last", "sum"):
+    got = H.host_test_score(rewards, metric, np.float32)
+    assert got.dtype == np.float32
+    np.testing.assert_allclose(got, train_test_score(jnp.asarray(rewards), metric), rtol=1e-6)
+  assert H.host_test_score(rewards, "sum", np.float32) == np.sum(np.asarray(rewards, np.float32))  # NumPy's sum
+  assert H.host_test_score([-3.0], "last", np.float32) == -3.0
+
+
+def test_host_metrics_success_is_strict_and_nan_covers_the_test():
+  spec = LineWorld().spec  # success_threshold −0.05
+  fit = {"nan": jnp.asarray(False), "explore_reward": jnp.asarray(-1.0, jnp.float32)}
+  m = H.host_metrics(fit, np.float32(-0.01), spec, 3, np.float32)
+  assert m["success"] and not m["nan"] and m["iteration"] == 3 and m["iteration"].dtype == np.int32
+  assert m["test_reward"].dtype == np.float32 and isinstance(m["explore_reward"], np.ndarray)
+  assert not H.host_metrics(fit, np.float32(-0.05), spec, 0, np.float32)["success"]  # equal is no success
+  assert H.host_metrics(fit, np.float32(np.nan), spec, 0, np.float32)["nan"]
+  assert H.host_metrics(dict(fit, nan=jnp.asarray(True)), np.float32(0.0), spec, 0, np.float32)["nan"]
+
+
+def test_abort_stops_safely_and_reports_where(episodic):
+  loop, _ = episodic
+  state = H.host_init(loop, jax.random.PRNGKey(0), HP)
+  assert loop.safety_stop == loop.env.stop  # the env's stop() by default
+
+  def broken_stop():
+    raise OSError("brake stuck")
+
+  with pytest.raises(HostLoopError) as info:
+    H.abort(loop._replace(safety_stop=broken_stop), state, 4, {"phase": "fit"}, ValueError("bad"))
+  message = str(info.value)
+  assert message.startswith("host loop aborted at iteration 4, fit: ValueError: bad.")
+  assert message.endswith("; the safety stop itself raised OSError: brake stuck")
+  assert info.value.state is state and (info.value.rollout, info.value.step) == (None, None)
+  assert "iteration 1, explore rollout 2 step 0:" in H.abort_message(1, {"phase": "explore", "rollout": 2, "step": 0},
+                                                                      RuntimeError())
+  with pytest.raises(TypeError, match="safety_stop must be callable"):
+    H.make_host_loop(loop.env, loop.learner, loop.config, safety_stop=3)
+  with pytest.raises(TypeError, match="env.spec must be a dpp_jax.EnvSpec"):
+    H.make_host_loop(object(), loop.learner, loop.config)
+
+
+def test_gymnasium_action_spaces_and_default_obs_scale():
+  from gymnasium import spaces
+
+  table, start, commands = H._gymnasium_actions(spaces.Discrete(3, start=-1), None)
+  np.testing.assert_array_equal(table, np.eye(3))
+  assert (start, commands) == (-1, None)  # action a sends start + a
+  box = spaces.Box(-1.0, 1.0, (2, 1), np.float32)
+  table, start, commands = H._gymnasium_actions(box, [[0.5, -0.5], [0.0, 1.0]])
+  assert start == 0 and commands.shape == (2, 2, 1) and commands.dtype == np.float32
+  np.testing.assert_array_equal(commands[0, :, 0], [0.5, -0.5])
+  with pytest.raises(TypeError, match="Discrete or Box"):
+    H._gymnasium_actions(spaces.MultiBinary(2), None)
+  obs = spaces.Box(np.array([-2.0, -np.inf, 0.0, -1e7]), np.array([4.0, np.inf, 0.0, 1e7]), dtype=np.float64)
+  np.testing.assert_array_equal(H._default_obs_scale(obs), [3.0, 1.0, 1.0, 1.0])  # only bounded dims scale
