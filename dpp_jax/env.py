@@ -20,8 +20,10 @@ implement it.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Literal, Protocol
 
+import jax
 import numpy as np
 
 TestMetric = Literal["last", "sum"]
@@ -96,3 +98,35 @@ class Env(Protocol):
   def step(self, params: Any, state: Any, action: Any) -> tuple[Any, Any]: ...
 
   def observe(self, params: Any, state: Any) -> Any: ...
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _step(env, params, state, action):
+  return env.step(params, state, action)
+
+
+@dataclasses.dataclass(frozen=True)
+class StepOnce:
+  """`env` with its `step` under one `jax.jit` (a nested call, the same computation): a
+  program with several rollouts (exploration and greedy test; the t-SNE rollouts of the
+  cap study) then traces the step once instead of once per rollout, ~10 s of tracing
+  each for MJX's bottle cap on a CPU. Measured on the cap study's --small version:
+  tracing 21 → 10 s and XLA compilation 37 → 20 s per variant, the same run time."""
+
+  env: Any
+
+  @property
+  def spec(self):
+    return self.env.spec
+
+  def default_params(self):
+    return self.env.default_params()
+
+  def reset(self, params, key):
+    return self.env.reset(params, key)
+
+  def step(self, params, state, action):
+    return _step(self.env, params, state, action)
+
+  def observe(self, params, state):
+    return self.env.observe(params, state)

@@ -14,6 +14,7 @@ times the number of runs (a sweep's B), at the run dtype's item size. It is a lo
 bound (XLA's temporaries come on top), so `check_run_fits` refuses only a run whose
 estimate alone exceeds the available memory: the host's MemAvailable on the CPU, the
 device's ``bytes_limit − bytes_in_use`` where `memory_stats()` reports them.
+`compiled_memory_bytes` reads what XLA says a compiled program needs (its memory analysis).
 """
 
 from __future__ import annotations
@@ -125,3 +126,18 @@ def check_run_fits(iterations: int, rollouts: int, steps: int, obs_size: int, *,
     f"{iterations}·{rollouts}·{steps}·{2 * int(obs_size) + 2} numbers ({_gib(parts.buffer)}){gram} "
     f"+ batch ({_gib(parts.batch)}), × {runs} run(s); only {_gib(available)} of {where or 'memory'} is available: "
     "lower --iterations/--rollouts/--steps, --capacity or the number of runs")
+
+
+def compiled_memory_bytes(compiled) -> dict:
+  """XLA's memory analysis of a compiled program (bytes): argument, output, temp,
+  generated_code and their peak estimate (argument + output + temp); {} where the
+  backend gives none."""
+  try:
+    mem = compiled.memory_analysis()
+  except Exception:  # noqa: BLE001 - not every backend implements it
+    return {}
+  if mem is None:
+    return {}
+  out = {k: int(getattr(mem, f"{k}_size_in_bytes", 0)) for k in ("argument", "output", "temp", "generated_code")}
+  out["peak_estimate"] = out["argument"] + out["output"] + out["temp"]
+  return out

@@ -296,3 +296,10 @@ def plot_band_panels(path: str, panels: Mapping[str, Mapping[str, dict]], metric
   fig.tight_layout()
   fig.savefig(path, dpi=110)
   plt.close(fig)
+
+
+def mean_std(x) -> dict:
+  """Mean and standard deviation over runs (axis 0) of [R, ...] values, and the values
+  per run, as JSON lists (float64)."""
+  x = np.asarray(x, np.float64)
+  return dict(mean=x.mean(0).tolist(), std=x.std(0).tolist(), per_rep=x.tolist())

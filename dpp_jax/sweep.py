@@ -11,7 +11,8 @@ shard=True)` splits that batch over all devices (dpp_jax/sharding.py).
 from __future__ import annotations
 
 import itertools
-from typing import Iterable, Mapping, NamedTuple, Sequence
+import time
+from typing import Any, Callable, Iterable, Mapping, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -160,24 +161,136 @@ def run_sweep(train, sweep: Sweep, *, shard: bool = False, devices=None):
   return jax.jit(jax.vmap(train))(sweep.keys, sweep.hparams)
 
 
-def timed_sweep(train, sweep: Sweep):
+def timed_sweep(train, sweep: Sweep, *, on_compiled: Callable[[float], None] | None = None):
   """`run_sweep` with compilation and the run timed apart (benchmarks and studies).
+
+  Args:
+    on_compiled: called with the compile seconds before the run starts (a progress line).
 
   Returns:
     (states, metrics [B, T] on the host, {"compile_s": ..., "run_s": ...}).
   """
-  import time
-
   fn = jax.jit(jax.vmap(train))
   start = time.perf_counter()
   compiled = fn.lower(sweep.keys, sweep.hparams).compile()
   compile_s = time.perf_counter() - start
+  if on_compiled is not None:
+    on_compiled(compile_s)
   start = time.perf_counter()
   states, metrics = jax.block_until_ready(compiled(sweep.keys, sweep.hparams))
   run_s = time.perf_counter() - start
   return states, jax.device_get(metrics), dict(compile_s=compile_s, run_s=run_s)
 
 
+def compile_chunked(train, sweep: Sweep, chunk: int):
+  """`jax.jit(jax.vmap(train))` compiled once for `chunk` runs of `sweep`, to run its runs
+  `chunk` at a time (bounded memory: one repetition at a time with ``chunk=1``).
+
+  Returns:
+    (run, compile seconds): ``run(i)`` calls the program on runs i .. i + chunk − 1 and
+    returns (states, metrics [chunk, T] as NumPy, seconds of the call).
+  """
+  fn = jax.jit(jax.vmap(train))
+  part = lambda tree, i: jax.tree.map(lambda x: x[i:i + chunk], tree)  # noqa: E731
+  start = time.perf_counter()
+  compiled = fn.lower(part(sweep.keys, 0), part(sweep.hparams, 0)).compile()
+  compile_s = time.perf_counter() - start
+
+  def run(i: int):
+    start = time.perf_counter()
+    states, metrics = jax.block_until_ready(compiled(part(sweep.keys, i), part(sweep.hparams, i)))
+    seconds = time.perf_counter() - start
+    return states, {k: np.asarray(v) for k, v in metrics.items()}, seconds
+
+  return run, compile_s
+
+
 def select_run(tree, index: int):
   """The `index`-th run of a batched pytree (sweep states, metrics or hparams)."""
   return jax.tree.map(lambda x: x[index], tree)
+
+
+class Program(NamedTuple):
+  """An ahead-of-time compiled program and its cost in seconds (`compile_programs`)."""
+
+  executable: Any
+  lower_s: float  # tracing + lowering (Python: holds the GIL)
+  xla_s: float  # XLA compilation (releases the GIL)
+
+  @property
+  def compile_s(self) -> float:
+    return self.lower_s + self.xla_s
+
+
+def compile_programs(lowerings: Mapping[str, Callable[[], Any]], report: Callable[[str], None] | None = None) -> dict:
+  """name -> `Program` for name -> (a function returning a `jax.stages.Lowered`).
+
+  One after the other (compiling on a second thread while the next one lowers gained
+  nothing: tracing then ran twice as slow). Nothing runs until all are built. `report`
+  gets one line per program with its seconds (None: silent).
+  """
+  programs = {}
+  for name, lower in lowerings.items():
+    start = time.perf_counter()
+    lowered = lower()
+    lower_s = time.perf_counter() - start
+    start = time.perf_counter()
+    executable = lowered.compile()
+    xla_s = time.perf_counter() - start
+    programs[name] = Program(executable, lower_s, xla_s)
+    if report is not None:
+      report(f"[{name}] traced + lowered in {lower_s:.1f} s, XLA compiled in {xla_s:.1f} s")
+  return programs
+
+
+def parse_grid(entries: Sequence[str]) -> list[dict]:
+  """The configurations of grid entries ``name=v1,v2,...`` (an HParams field) or
+  ``name1,name2=v1,v2,...`` (fields tied to the same value): a list of {field: value},
+  the product of the entries (``[{}]`` for none).
+
+  Raises:
+    ValueError: a malformed entry, an unknown field, values that are not numbers.
+  """
+  axes = []
+  for entry in entries:
+    names, sep, values = entry.partition("=")
+    names = [n.strip() for n in names.split(",") if n.strip()]
+    if not sep or not names:
+      raise ValueError(f"--grid {entry!r}: expected name=v1,v2 or name1,name2=v1,v2")
+    unknown = [n for n in names if n not in HParams._fields]
+    if unknown:
+      raise ValueError(f"--grid {entry!r}: unknown hyperparameter {unknown[0]!r}; known: {', '.join(HParams._fields)}")
+    try:
+      points = [float(v) for v in values.split(",") if v.strip()]
+    except ValueError:
+      raise ValueError(f"--grid {entry!r}: values must be numbers") from None
+    if not points:
+      raise ValueError(f"--grid {entry!r}: no values")
+    axes.append([{n: v for n in names} for v in points])
+  return [dict(kv for part in combo for kv in part.items()) for combo in itertools.product(*axes)] or [{}]
+
+
+def config_sweep(base: HParams, configs: Sequence[Mapping[str, float]], seeds: Sequence[int]) -> Sweep:
+  """One flat `Sweep` over configs × seeds (config-major: run r has config r // S and
+  seed r % S), each config replacing fields of `base`; validates every value first."""
+  parts = [make_sweep(base._replace(**cfg), seeds) for cfg in configs]
+  cat = lambda *xs: np.concatenate([np.asarray(x) for x in xs])  # noqa: E731
+  return Sweep(keys=jnp.concatenate([p.keys for p in parts]),
+               hparams=jax.tree.map(lambda *xs: jnp.concatenate(xs), *[p.hparams for p in parts]),
+               seeds=cat(*[p.seeds for p in parts]),
+               grid=[cfg for cfg in configs for _ in seeds],
+               host_hparams=jax.tree.map(cat, *[p.host_hparams for p in parts]))
+
+
+def split_by_grid(metrics, sweep: Sweep, grid: Mapping[str, Sequence[float]] | None):
+  """The runs of each value of a one-field `grid`: [(label suffix, {name: value}, metrics
+  of that value's runs)]; one item with every run (and an empty suffix) without a grid."""
+  if not grid:
+    return [("", {}, metrics)]
+  (name, values), = grid.items()
+  field = np.asarray(getattr(sweep.host_hparams, name))
+  out = []
+  for value in values:
+    index = np.flatnonzero(np.isclose(field, value))
+    out.append((f" {name}={value:g}", {name: value}, jax.tree.map(lambda x: np.asarray(x)[index], metrics)))
+  return out
