@@ -32,7 +32,7 @@ NAME=v1,v2`` (fig4_4, fig4_6) puts a hyperparameter grid × the repetitions into
 algorithm's one vmapped call and prints a row per value.
 
 Algorithms are named ``sadpp``, ``lspi``, ``sadpp-dual`` (the exact dual form of
-`dpp_jax.learners.linear`), ``ludpp@P`` and ``lulspi@P`` (P = P_NNS). The LUDPP active
+`dpp_jax.learners.linear`), ``ludpp@P`` and ``lulspi@P`` (P = P_NNS; `dpp_jax.rbf_learners`). The LUDPP active
 set holds at most min(M, samples per iteration × P, --max-active) RBFs (its static
 capacity); a run whose set overflowed is counted in the ``full`` column.
 
@@ -40,21 +40,23 @@ Test rollouts: `dpp_jax.train` tests the greedy policy for J steps (the explorat
 rollout length). The thesis's pendulum tests are longer than (§4.2.1: 500 vs 200) or
 independent of (§3.3: several J) the rollout length, so every study here re-tests each
 iteration's policy with a greedy rollout of --test-steps steps from the deterministic
-start (`study_train`); ``test_reward`` and ``success`` below are that test's.
+start (`dpp_jax.evaluation.train_with_test`); ``test_reward`` and ``success`` below are
+that test's.
 
 Settings the thesis leaves open and what is used (docs/results_linear.md discusses them):
 σ = "α = 0.01" of §3.3/§4.2.1; η_explore = 0.01 in §4.2.1 (it gives η = 1e-4 and "β =
 0.01"); 10×50 samples per iteration on the 2- and 3-DOF reacher ("10 samples/iteration";
 10×50 is stated for 4 DOF); relative joint angles; analytic kinematics (equal to
 mjx.kinematics within 1e-5, and much faster to compile on the CPU).
+
+The rows, summaries, figures and the benchmark are `dpp_jax.studies.linear`; this script
+builds the environments and grids, runs the studies' rows and prints.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
-import time
 
 from dpp_jax.xla_flags import configure_cpu
 
@@ -69,33 +71,13 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import envs_mjx  # noqa: E402
-from dpp_jax import operators  # noqa: E402
+from dpp_jax.evaluation import train_with_test, value_and_policy_maps  # noqa: E402
 from dpp_jax.features import default_grid  # noqa: E402
 from dpp_jax.hparams import HParams, check_positive_int  # noqa: E402
-from dpp_jax.learners.base import Learner  # noqa: E402
-from dpp_jax.learners.linear import lspi, sadpp  # noqa: E402
-from dpp_jax.learners.ludpp import ludpp, lulspi  # noqa: E402
-from dpp_jax.results import band_curves, device_name, plot_band_panels, pyplot, summarise_runs, write_json  # noqa: E402
-from dpp_jax.sweep import make_sweep, run_sweep  # noqa: E402
-from dpp_jax.train import TrainConfig, make_trainer, rollout  # noqa: E402
-
-# The largest grid the primal (θ ∈ R^M, A ∈ R^{M×M}) solvers are built for: 4 bytes·M²
-# per run is 1.6 GB at M = 20000; beyond it use sadpp-dual or the local learners.
-MAX_PRIMAL_RBFS = 20000
-
-# The thesis's numbers (docs/results_linear.md puts ours beside them).
-THESIS = {
-  "fig4_4": {"ludpp@1": dict(active_percent=30.6, note="converges, a few more iterations than SADPP"),
-             "lulspi@1": dict(note="does not converge")},
-  "fig4_6": {
-    2: {"ludpp@10": dict(active_percent=14.38), "ludpp@50": dict(active_percent=25.68),
-        "ludpp@100": dict(active_percent=36.64), "note": "LUDPP at P = 10/50/100 converges within 30 iterations; LULSPI poor"},
-    3: {"ludpp@10": dict(active_percent=6.87), "ludpp@100": dict(active_percent=15.60),
-        "ludpp@1000": dict(active_percent=36.26), "note": "LUDPP close to SADPP within 30 iterations; LSPI/LULSPI unstable"},
-    4: {"ludpp@100": dict(active_percent=1.68), "ludpp@1000": dict(active_percent=5.17),
-        "note": "LUDPP success rate high at P = 100, 1000; LULSPI never converges"},
-  },
-}
+from dpp_jax.rbf_learners import build_learner, parse_algos, with_random_init  # noqa: E402
+from dpp_jax.results import device_name, write_json  # noqa: E402
+from dpp_jax.studies import linear  # noqa: E402
+from dpp_jax.train import TrainConfig  # noqa: E402
 
 SMALL = {
   "fig3_2": dict(reps=3, iterations=3, lengths="25,50", rollouts=2, test_steps=100, map_points=25),
@@ -106,195 +88,6 @@ SMALL = {
 FIG4_6_ALGOS = {2: "sadpp,lspi,ludpp@1,ludpp@10,ludpp@50,ludpp@100,lulspi@1,lulspi@10,lulspi@50,lulspi@100",
                 3: "sadpp,lspi,ludpp@1,ludpp@10,ludpp@100,ludpp@1000,lulspi@1,lulspi@10,lulspi@100,lulspi@1000",
                 4: "sadpp-dual,ludpp@1,ludpp@10,ludpp@100,ludpp@1000,lulspi@1,lulspi@10,lulspi@100,lulspi@1000"}
-
-
-# Building blocks --------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class AlgoSpec:
-  """One algorithm of a study: ``name`` ∈ {sadpp, lspi, sadpp-dual, ludpp, lulspi}, P_NNS."""
-
-  name: str
-  num_nearest: int | None = None
-
-  @property
-  def label(self) -> str:
-    return self.name if self.num_nearest is None else f"{self.name}@{self.num_nearest}"
-
-  @property
-  def local(self) -> bool:
-    return self.name in ("ludpp", "lulspi")
-
-  @property
-  def family(self) -> str:
-    """``"dpp"`` (KL-regularised: SADPP, LUDPP) or ``"pi"`` (greedy: LSPI, LULSPI)."""
-    return "dpp" if self.name in ("sadpp", "sadpp-dual", "ludpp") else "pi"
-
-
-def parse_algos(text: str) -> list[AlgoSpec]:
-  """``"sadpp,lspi,ludpp@10"`` -> AlgoSpecs. Raises ValueError on unknown names or bad P_NNS."""
-  out = []
-  for item in filter(None, (s.strip() for s in text.split(","))):
-    name, _, p = item.partition("@")
-    if name not in ("sadpp", "lspi", "sadpp-dual", "ludpp", "lulspi"):
-      raise ValueError(f"unknown algorithm {name!r}: use sadpp, lspi, sadpp-dual, ludpp@P or lulspi@P")
-    if (name in ("ludpp", "lulspi")) != bool(p):
-      raise ValueError(f"{item!r}: P_NNS is given as ludpp@P / lulspi@P, and only for those")
-    num = None
-    if p:
-      try:
-        num = int(p)
-      except ValueError:
-        raise ValueError(f"P_NNS must be an integer, got {p!r} in {item!r}") from None
-      check_positive_int("P_NNS", num)
-    out.append(AlgoSpec(name, num))
-  if not out:
-    raise ValueError("no algorithm given")
-  return out
-
-
-def active_capacity(grid_size: int, samples: int, num_nearest: int, max_active: int) -> int:
-  """Static active-set capacity: min(M, samples·P_NNS, max_active) (with "iteration" the
-  set never holds more than samples·P distinct RBFs)."""
-  return max(1, min(grid_size, samples * num_nearest, max_active))
-
-
-def build_learner(algo: AlgoSpec, spec, grid, cfg: TrainConfig, max_active: int, **local_options) -> Learner:
-  """The learner of `algo` on `grid`. Every check runs here, before anything is traced.
-
-  ``local_options`` (``targets``, ``active_set``, ``solver``) go to `LUDPPConfig`;
-  ``solver="auto"`` (the default) solves the active block in dual form when its capacity
-  exceeds the buffer's (`dpp_jax.learners.ludpp`), in primal form otherwise.
-
-  Raises:
-    ValueError: P_NNS > M (LUDPPConfig), a primal grid over MAX_PRIMAL_RBFS.
-  """
-  if algo.local:
-    if algo.num_nearest > grid.size:
-      raise ValueError(f"P_NNS={algo.num_nearest} is out of range: allowed 1 <= P_NNS <= M = {grid.size} RBFs")
-    make = ludpp if algo.name == "ludpp" else lulspi
-    cap = active_capacity(grid.size, cfg.samples_per_iteration, algo.num_nearest, max_active)
-    options = dict(local_options)
-    if options.get("solver", "auto") == "auto":
-      options["solver"] = "dual" if cap > cfg.buffer_capacity else "primal"
-    return make(spec, grid=grid, num_nearest=algo.num_nearest, capacity=cap, **options)
-  if algo.name == "sadpp-dual":
-    return sadpp(spec, grid=grid, solver="dual", capacity=cfg.buffer_capacity)
-  if grid.size > MAX_PRIMAL_RBFS:
-    raise ValueError(f"{algo.name} (primal) on M = {grid.size} RBFs needs an M×M system per run: allowed "
-                     f"M <= {MAX_PRIMAL_RBFS}; use sadpp-dual or ludpp@P")
-  return (sadpp if algo.name == "sadpp" else lspi)(spec, grid=grid)
-
-
-def with_random_init(learner: Learner, scale: float) -> Learner:
-  """θ_0 ~ N(0, scale²) on every RBF (§3.3: "Initialized by RBFs with random weights").
-  ``scale = 0`` returns the learner unchanged (θ_0 = 0)."""
-  if scale == 0:
-    return learner
-
-  def init(key, hparams):
-    state = learner.init(key, hparams)
-    return state._replace(theta=scale * jax.random.normal(key, state.theta.shape, state.theta.dtype))
-
-  return learner._replace(init=init)
-
-
-def study_train(env, learner: Learner, cfg: TrainConfig, test_steps: int, env_params=None, test_params=None):
-  """`train(key, hparams)` of `dpp_jax.train` whose ``test_reward``/``success`` come from a
-  greedy test of ``test_steps`` steps under ``test_params`` (default: the env's default
-  params, a deterministic start), whatever the exploration rollout length J or the
-  exploration params ``env_params``.
-
-  The trainer's own J-step test stays in the metrics as ``test_reward_j``.
-  """
-  check_positive_int("test_steps", test_steps)
-  trainer = make_trainer(env, learner, cfg, env_params)
-  test_params = env.default_params() if test_params is None else test_params
-  spec = env.spec
-
-  def test(learner_state, hparams):
-    prefs = lambda obs: learner.preferences(learner_state, hparams, obs)  # noqa: E731
-    traj, _ = rollout(env, test_params, prefs, jax.random.PRNGKey(0), test_steps, greedy=True)
-    return traj.reward[-1] if spec.test_metric == "last" else jnp.sum(traj.reward)
-
-  def iteration(hparams, state, _):
-    state, m = trainer.run(state, hparams, 1)
-    m = {k: v[0] for k, v in m.items()}
-    reward = test(state.learner_state, hparams)
-    m["test_reward_j"] = m["test_reward"]
-    m["test_reward"] = reward
-    m["success"] = reward > spec.success_threshold
-    m["nan"] = m["nan"] | ~jnp.isfinite(reward)
-    return state, m
-
-  def train(key, hparams):
-    return jax.lax.scan(lambda s, x: iteration(hparams, s, x), trainer.init(key, hparams), None,
-                        length=cfg.iterations)
-
-  return train
-
-
-def parse_sweep(text: str | None) -> dict:
-  """``"eta_explore=0.01,0.1,1"`` -> {"eta_explore": [0.01, 0.1, 1.0]} ({} for None)."""
-  if not text:
-    return {}
-  name, _, values = text.partition("=")
-  if name not in HParams._fields or not values:
-    raise ValueError(f"--sweep takes NAME=v1,v2,... with NAME one of {', '.join(HParams._fields)}; got {text!r}")
-  try:
-    return {name: [float(v) for v in values.split(",")]}
-  except ValueError:
-    raise ValueError(f"--sweep values must be numbers, got {values!r}") from None
-
-
-def timed_sweep(train, hparams: HParams, reps: int, seed_offset: int = 0, grid: dict | None = None):
-  """One vmapped call over reps × (grid values); returns (states, metrics, seconds, sweep)."""
-  sweep = make_sweep(hparams, seeds=range(seed_offset, seed_offset + reps), grid=grid)
-  start = time.perf_counter()
-  states, metrics = run_sweep(train, sweep)
-  metrics = jax.device_get(metrics)
-  return states, metrics, time.perf_counter() - start, sweep
-
-
-def split_by_grid(metrics, sweep, grid: dict):
-  """[(label suffix, {name: value}, metrics of that grid point's runs)]; one item, all runs,
-  without a grid."""
-  if not grid:
-    return [("", {}, metrics)]
-  (name, values), = grid.items()
-  field = np.asarray(getattr(sweep.host_hparams, name))
-  out = []
-  for value in values:
-    index = np.flatnonzero(np.isclose(field, value))
-    out.append((f" {name}={value:g}", {name: value}, jax.tree.map(lambda x: np.asarray(x)[index], metrics)))
-  return out
-
-
-def curves(metrics, names=("test_reward", "success", "active_fraction", "bellman_error")) -> dict:
-  """Mean, 10% and 90% per iteration over the runs of each metric present."""
-  return band_curves(metrics, names)
-
-
-def summarise(metrics, tail: int = 5) -> dict:
-  """`summarise_runs` plus the numbers the thesis quotes: the mean test reward over the last
-  `tail` iterations, "unstable" runs (final reward more than 10% of |best| below the run's
-  best, or NaN) and the mean active fraction (percent of M, over runs and iterations)."""
-  out = summarise_runs(metrics)
-  reward = np.asarray(metrics["test_reward"], np.float64)
-  best = np.nanmax(reward, axis=1)
-  final = reward[:, -1]
-  out.update(
-    reward_tail_mean=float(np.nanmean(reward[:, -tail:])),
-    reward_final_mean=float(np.nanmean(final)),
-    reward_best_mean=float(np.nanmean(best)),
-    unstable_runs=int(np.sum(~np.isfinite(final) | (final < best - 0.1 * np.abs(best)))),
-  )
-  if "active_fraction" in metrics:
-    frac = np.asarray(metrics["active_fraction"], np.float64)
-    out.update(active_percent=float(100 * frac.mean()), active_count_mean=float(np.asarray(metrics["active_count"]).mean()),
-               active_full_runs=int(np.asarray(metrics["active_full"], bool).any(axis=1).sum()))
-  return out
 
 
 HEADER = (f"{'row':>26} {'M':>7} {'runs':>4} {'ever':>5} {'final':>5} {'first':>5} {'r tail':>9} {'r best':>9} "
@@ -308,92 +101,6 @@ def print_row(row: dict):
   print(f"{row['label']:>26} {row['rbfs']:>7} {row['runs']:>4} {row['success_ever']:>5.2f} {row['success_final']:>5.2f} "
         f"{first:>5} {row['reward_tail_mean']:>9.1f} {row['reward_best_mean']:>9.1f} {row['unstable_runs']:>4} "
         f"{active:>6} {full:>4} {row['nan_runs']:>3} {row['seconds']:>7.1f}", flush=True)
-
-
-def base_row(study, label, algo: AlgoSpec, learner, env, grid, cfg, hparams, args, seconds, test_steps):
-  return dict(study=study, label=label, algo=algo.label, family=algo.family, env=env.spec.name, rbfs=grid.size,
-              grid=list(grid.shape), device=device_name(), seconds=seconds, iterations=cfg.iterations,
-              rollouts=cfg.rollouts, steps=cfg.steps, test_steps=test_steps, reps=args.reps,
-              active_capacity=getattr(learner.config, "capacity", None) if algo.local else None,
-              targets=learner.config.targets if algo.local else None,
-              active_set=learner.config.active_set if algo.local else None,
-              hparams={k: float(v) for k, v in hparams._asdict().items()}, small=bool(args.small))
-
-
-# Plots ------------------------------------------------------------------------------------
-
-
-def plot_panels(path, panels: dict, metric: str, ylabel: str, title: str, log=False, hline=None, scale=1.0):
-  """One panel per key (key -> {line label -> curves}); mean line and 10–90% band."""
-  plot_band_panels(path, panels, metric, ylabel, title, log=log, hline=hline, scale=scale, first_iteration=1,
-                   panel_width=4.2)
-
-
-def value_and_policy_maps(learner: Learner, state, hparams, family: str, points: int):
-  """V(θ, θ̇) and the greedy action on a points × points grid of pendulum states.
-
-  V = M_ηΨ (eq. 3.15) for the DPP family, max_a Q for LSPI. Returns (theta [P], theta_dot
-  [P], V [P_dot, P], action [P_dot, P])."""
-  theta = np.linspace(-np.pi, np.pi, points)
-  theta_dot = np.linspace(-3 * np.pi, 3 * np.pi, points)
-  obs = jnp.asarray(np.stack(np.meshgrid(theta, theta_dot), -1).reshape(-1, 2), jnp.result_type(float))
-
-  def one(o):
-    psi = learner.preferences(state, hparams, o)
-    v = operators.boltzmann_softmax(psi, hparams.eta) if family == "dpp" else jnp.max(psi)
-    return v, operators.greedy_action(psi)
-
-  v, a = jax.jit(jax.vmap(one))(obs)
-  return theta, theta_dot, np.asarray(v).reshape(points, points), np.asarray(a).reshape(points, points)
-
-
-def plot_maps(path_value, path_policy, maps: dict, torques):
-  """Figs. 3.3 (V) and 3.4 (greedy action: red/green/blue = −1/0/+1 for three torques)."""
-  plt = pyplot()
-  from matplotlib.colors import ListedColormap
-
-  keys = list(maps)
-  for path, kind in ((path_value, "value"), (path_policy, "policy")):
-    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.5), squeeze=False)
-    for ax, key in zip(axes[0], keys):
-      theta, theta_dot, v, a = maps[key]
-      extent = (theta[0], theta[-1], theta_dot[0], theta_dot[-1])
-      if kind == "value":
-        im = ax.imshow(v, origin="lower", extent=extent, aspect="auto", cmap="jet")
-        fig.colorbar(im, ax=ax)
-      else:
-        n = len(torques)
-        cmap = ListedColormap(["red", "green", "blue"]) if n == 3 else plt.get_cmap("coolwarm", n)
-        im = ax.imshow(a, origin="lower", extent=extent, aspect="auto", cmap=cmap, vmin=-0.5, vmax=n - 0.5)
-        bar = fig.colorbar(im, ax=ax, ticks=range(n))
-        bar.ax.set_yticklabels([f"{u:g}" for u in torques])
-      ax.set_title(key, fontsize=9)
-      ax.set_xlabel("θ (rad)")
-      ax.set_ylabel("θ̇ (rad/s)")
-    fig.suptitle("Fig. 3.3: V = M_ηΨ (SADPP), max_a Q (LSPI)" if kind == "value" else
-                 "Fig. 3.4: greedy action (torque, N·m)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def plot_final_vs_length(path, rows):
-  plt = pyplot()
-  fig, ax = plt.subplots(figsize=(4.8, 3.3))
-  for algo in dict.fromkeys(r["algo"] for r in rows):
-    sel = [r for r in rows if r["algo"] == algo]
-    ax.errorbar([r["steps"] for r in sel], [r["reward_tail_mean"] for r in sel],
-                yerr=[r["reward_tail_std"] for r in sel], marker="o", capsize=3, label=algo)
-  ax.set_xscale("log", base=2)
-  ax.set_xlabel("rollout length J (I = 5 rollouts per iteration)")
-  ax.set_ylabel("test reward, mean of last iterations")
-  ax.legend(fontsize=8)
-  fig.tight_layout()
-  fig.savefig(path, dpi=110)
-  plt.close(fig)
-
-
-# Studies ----------------------------------------------------------------------------------
 
 
 def pick(given, default):
@@ -411,13 +118,29 @@ def pendulum_grid(env, per_state_dim, args):
                       action_width=args.action_width)
 
 
-def scaled_pendulum_params(env, torque_scale: float):
-  """The pendulum's default params with torques s·u (the spec's action table, u/max|u|, and
-  so the RBF grid, stay the same)."""
-  if not (torque_scale > 0 and np.isfinite(torque_scale)):
-    raise ValueError(f"torque_scale={torque_scale} is out of range: allowed > 0")
-  params = env.default_params()
-  return params._replace(torques=torque_scale * params.torques)
+def parse_sweep(text: str | None) -> dict:
+  """``"eta_explore=0.01,0.1,1"`` -> {"eta_explore": [0.01, 0.1, 1.0]} ({} for None)."""
+  if not text:
+    return {}
+  name, _, values = text.partition("=")
+  if name not in HParams._fields or not values:
+    raise ValueError(f"--sweep takes NAME=v1,v2,... with NAME one of {', '.join(HParams._fields)}; got {text!r}")
+  try:
+    return {name: [float(v) for v in values.split(",")]}
+  except ValueError:
+    raise ValueError(f"--sweep values must be numbers, got {values!r}") from None
+
+
+def ludpp_options(args) -> dict:
+  return dict(targets=args.targets, active_set=args.active_set, solver=args.ludpp_solver)
+
+
+def run_grid_study(study, args, env, grid, cfg, algos, hparams, test_steps, tag="", env_params=None):
+  """`dpp_jax.studies.linear.run_grid_study` with the flags' settings; prints each row."""
+  return linear.run_grid_study(study, env, grid, cfg, algos, hparams, test_steps, reps=args.reps,
+                               seed_offset=args.seed_offset, max_active=args.max_active,
+                               ludpp_options=ludpp_options(args), sweep_grid=parse_sweep(args.sweep), small=args.small,
+                               tag=tag, env_params=env_params, report=print_row)
 
 
 def study_fig3_2(args):
@@ -425,7 +148,7 @@ def study_fig3_2(args):
   env = envs_mjx.make_env("pendulum", torques="three")
   grid = pendulum_grid(env, pick(args.per_state_dim, 11), args)
   hparams = hparams_from(args, eta=0.01, eta_explore=0.01, sigma=0.01)
-  test_params = scaled_pendulum_params(env, args.torque_scale)
+  test_params = linear.scaled_pendulum_params(env, args.torque_scale)
   params = test_params._replace(init_noise=jnp.full((2,), args.init_noise, test_params.dt.dtype))
   lengths = [check_positive_int("rollout length", int(j)) for j in pick(args.lengths, "25,50,100,200").split(",")]
   algos = parse_algos(args.algos or "sadpp,lspi")
@@ -439,12 +162,13 @@ def study_fig3_2(args):
   rows, panels, maps = [], {}, {}
   map_length = args.map_length or max(lengths)
   for j, cfg, algo, learner in jobs:
-    train = study_train(env, learner, cfg, test_steps, env_params=params, test_params=test_params)
-    states, metrics, seconds, sweep = timed_sweep(train, hparams, args.reps, args.seed_offset)
+    train = train_with_test(env, learner, cfg, test_steps, env_params=params, test_params=test_params)
+    states, metrics, seconds, sweep = linear.run_reps(train, hparams, args.reps, args.seed_offset)
     label = f"{algo.label} {cfg.rollouts}x{j}"
     tail = np.asarray(metrics["test_reward"], np.float64)[:, -min(5, cfg.iterations):].mean(axis=1)
-    row = dict(base_row("fig3_2", label, algo, learner, env, grid, cfg, hparams, args, seconds, test_steps),
-               **summarise(metrics), reward_tail_std=float(tail.std()), curves=curves(metrics),
+    row = dict(linear.base_row("fig3_2", label, algo, learner, env, grid, cfg, hparams, seconds, test_steps,
+                               reps=args.reps, small=args.small),
+               **linear.summarise(metrics), reward_tail_std=float(tail.std()), curves=linear.curves(metrics),
                theta0_scale=args.theta0_scale, init_noise=args.init_noise, torque_scale=args.torque_scale)
     rows.append(row)
     print_row(row)
@@ -452,47 +176,19 @@ def study_fig3_2(args):
     if j == map_length:
       first = jax.tree.map(lambda x: x[0], (states.learner_state, sweep.hparams))
       maps[f"{algo.label.upper()} ({cfg.rollouts}×{j}, final, rep 0)"] = value_and_policy_maps(
-        learner, *first, algo.family, pick(args.map_points, 101))
+        learner, *first, algo.family, pick(args.map_points, 101), (-np.pi, np.pi), (-3 * np.pi, 3 * np.pi))
     write_json(os.path.join(args.out, "fig3_2.json"), rows)
   torques = "{" + ", ".join(f"{args.torque_scale * u:g}" for u in envs_mjx.pendulum.TORQUES["three"]) + "}"
-  plot_panels(os.path.join(args.out, "fig3_2_reward.png"), panels, "test_reward", f"test reward ({test_steps}-step sum)",
-              f"Fig. 3.2: SADPP vs LSPI, pendulum u ∈ {torques} N·m, {grid.size} RBFs", hline=env.spec.success_threshold)
-  plot_final_vs_length(os.path.join(args.out, "fig3_2_final_vs_length.png"), rows)
+  linear.plot_panels(os.path.join(args.out, "fig3_2_reward.png"), panels, "test_reward",
+                     f"test reward ({test_steps}-step sum)",
+                     f"Fig. 3.2: SADPP vs LSPI, pendulum u ∈ {torques} N·m, {grid.size} RBFs",
+                     hline=env.spec.success_threshold)
+  linear.plot_final_vs_length(os.path.join(args.out, "fig3_2_final_vs_length.png"), rows)
   if maps:
     keys = sorted(maps, key=lambda k: not k.startswith("LSPI"))  # LSPI left, SADPP right (thesis)
-    plot_maps(os.path.join(args.out, "fig3_3_value.png"), os.path.join(args.out, "fig3_4_policy.png"),
-              {k: maps[k] for k in keys}, [args.torque_scale * u for u in envs_mjx.pendulum.TORQUES["three"]])
+    linear.plot_maps(os.path.join(args.out, "fig3_3_value.png"), os.path.join(args.out, "fig3_4_policy.png"),
+                     {k: maps[k] for k in keys}, [args.torque_scale * u for u in envs_mjx.pendulum.TORQUES["three"]])
   return rows
-
-
-def ludpp_options(args) -> dict:
-  return dict(targets=args.targets, active_set=args.active_set, solver=args.ludpp_solver)
-
-
-def run_grid_study(study, args, env, grid, cfg, algos, hparams, test_steps, tag="", env_params=None):
-  """Builds every learner first (validation before any compile), then one vmapped call each."""
-  learners = [(algo, build_learner(algo, env.spec, grid, cfg, args.max_active, **ludpp_options(args))) for algo in algos]
-  hp_grid = parse_sweep(args.sweep)
-  make_sweep(hparams, seeds=range(args.reps), grid=hp_grid)  # validates the swept values
-  rows = []
-  for algo, learner in learners:
-    train = study_train(env, learner, cfg, test_steps, env_params=env_params, test_params=env_params)
-    _, metrics, seconds, sweep = timed_sweep(train, hparams, args.reps, args.seed_offset, hp_grid)
-    for suffix, values, picked in split_by_grid(metrics, sweep, hp_grid):
-      row = dict(base_row(study, f"{algo.label}{tag}{suffix}", algo, learner, env, grid, cfg, hparams, args, seconds,
-                          test_steps), **summarise(picked), curves=curves(picked))
-      row["hparams"].update(values)
-      row["runs_in_call"] = sweep.size
-      rows.append(row)
-      print_row(row)
-  return rows
-
-
-def family_panels(rows, dpp_title, pi_title, tag=""):
-  panels = {dpp_title: {}, pi_title: {}}
-  for r in rows:
-    panels[dpp_title if r["family"] == "dpp" else pi_title][r["label"].replace(tag, "")] = r["curves"]
-  return panels
 
 
 def study_fig4_4(args):
@@ -503,19 +199,19 @@ def study_fig4_4(args):
   hparams = hparams_from(args, eta=1e-4, eta_explore=0.01, sigma=0.01)
   algos = parse_algos(args.algos or "sadpp,lspi,ludpp@100,ludpp@10,ludpp@1,lulspi@100,lulspi@10,lulspi@1")
   test_steps = pick(args.test_steps, 500)
-  params = scaled_pendulum_params(env, args.torque_scale)
+  params = linear.scaled_pendulum_params(env, args.torque_scale)
   rows = []
   for row in run_grid_study("fig4_4", args, env, grid, cfg, algos, hparams, test_steps, env_params=params):
-    row["thesis"] = THESIS["fig4_4"].get(row["algo"])
+    row["thesis"] = linear.THESIS["fig4_4"].get(row["algo"])
     row["torque_scale"] = args.torque_scale
     rows.append(row)
     write_json(os.path.join(args.out, "fig4_4.json"), rows)
-  panels = family_panels(rows, "SADPP / LUDPP", "LSPI / LULSPI")
+  panels = linear.family_panels(rows, "SADPP / LUDPP", "LSPI / LULSPI")
   title = f"Fig. 4.4: pendulum, {grid.size} RBFs, {cfg.rollouts}×{cfg.steps} samples/iteration"
-  plot_panels(os.path.join(args.out, "fig4_4_reward.png"), panels, "test_reward", f"test reward ({test_steps}-step sum)",
-              title, hline=env.spec.success_threshold)
-  plot_panels(os.path.join(args.out, "fig4_4_active.png"), panels, "active_fraction", "active RBFs (% of M)",
-              title + ": active set", scale=100.0)
+  linear.plot_panels(os.path.join(args.out, "fig4_4_reward.png"), panels, "test_reward",
+                     f"test reward ({test_steps}-step sum)", title, hline=env.spec.success_threshold)
+  linear.plot_panels(os.path.join(args.out, "fig4_4_active.png"), panels, "active_fraction", "active RBFs (% of M)",
+                     title + ": active set", scale=100.0)
   return rows
 
 
@@ -538,17 +234,17 @@ def study_fig4_6(args):
     dof_rows = run_grid_study("fig4_6", args, env, grid, cfg, algos, hparams, test_steps, tag=f" {dof}-DOF")
     for row in dof_rows:
       row["dof"] = dof
-      row["thesis"] = THESIS["fig4_6"].get(dof, {}).get(row["algo"])
+      row["thesis"] = linear.THESIS["fig4_6"].get(dof, {}).get(row["algo"])
     rows += dof_rows
     write_json(os.path.join(args.out, "fig4_6.json"), rows)
     figure = {2: "fig4_6", 3: "fig4_8", 4: "fig4_9"}.get(dof, f"fig4_x_{dof}dof")
-    panels = family_panels(dof_rows, "SADPP / LUDPP", "LSPI / LULSPI", tag=f" {dof}-DOF")
+    panels = linear.family_panels(dof_rows, "SADPP / LUDPP", "LSPI / LULSPI", tag=f" {dof}-DOF")
     title = f"{dof}-DOF reacher, {grid.size} RBFs, {cfg.rollouts}×{cfg.steps} samples/iteration"
-    plot_panels(os.path.join(args.out, f"{figure}_reward.png"), panels, "test_reward", "test reward (last step)",
-                title, log=True, hline=env.spec.success_threshold)
-    plot_panels(os.path.join(args.out, f"{figure}_success.png"), panels, "success", "success rate", title)
-    plot_panels(os.path.join(args.out, f"{figure}_active.png"), panels, "active_fraction", "active RBFs (% of M)",
-                title + ": active set", scale=100.0)
+    linear.plot_panels(os.path.join(args.out, f"{figure}_reward.png"), panels, "test_reward", "test reward (last step)",
+                       title, log=True, hline=env.spec.success_threshold)
+    linear.plot_panels(os.path.join(args.out, f"{figure}_success.png"), panels, "success", "success rate", title)
+    linear.plot_panels(os.path.join(args.out, f"{figure}_active.png"), panels, "active_fraction", "active RBFs (% of M)",
+                       title + ": active set", scale=100.0)
   return rows
 
 
@@ -580,44 +276,6 @@ BENCH_SMALL = {  # CPU-sized: fewer samples per iteration on the pendulum's 3600
 }
 
 
-def memory_bytes(compiled) -> dict:
-  """XLA's compiled memory analysis (bytes), or {} where the backend gives none."""
-  try:
-    mem = compiled.memory_analysis()
-  except Exception:  # noqa: BLE001 - not every backend implements it
-    return {}
-  if mem is None:
-    return {}
-  out = {k: int(getattr(mem, f"{k}_size_in_bytes", 0)) for k in ("argument", "output", "temp", "generated_code")}
-  out["peak_estimate"] = out["argument"] + out["output"] + out["temp"]
-  return out
-
-
-def bench_one(env, grid, algo: AlgoSpec, cfg: TrainConfig, hparams, max_active, timed_iterations: int):
-  """Seconds per iteration (mean of `timed_iterations` after one warm-up iteration, the
-  buffer filling towards `cfg.buffer_capacity`) of one run, and compiled memory."""
-  learner = build_learner(algo, env.spec, grid, cfg, max_active, solver="auto")
-  trainer = make_trainer(env, learner, cfg)
-  hp = hparams.as_arrays()
-  state = trainer.init(jax.random.PRNGKey(0), hp)
-  start = time.perf_counter()
-  compiled = jax.jit(trainer.run, static_argnums=2).lower(state, hp, 1).compile()
-  compile_s = time.perf_counter() - start
-  state, m = compiled(state, hp)
-  jax.block_until_ready(m)
-  times = []
-  for _ in range(timed_iterations):
-    start = time.perf_counter()
-    state, m = compiled(state, hp)
-    jax.block_until_ready(m)
-    times.append(time.perf_counter() - start)
-  return dict(algo=algo.label, rbfs=grid.size, compile_s=compile_s, seconds_per_iteration=float(np.mean(times)),
-              seconds_last_iteration=float(times[-1]), samples_final=int(state.buffer.size),
-              active_capacity=getattr(learner.config, "capacity", None) if algo.local else None,
-              solver=getattr(learner.config, "solver", None),
-              active_count=int(m["active_count"][0]) if "active_count" in m else None, **memory_bytes(compiled))
-
-
 def study_bench(args):
   cases = args.cases.split(",") if args.cases else list(BENCH_SMALL if args.small else BENCH_CASES)
   hparams = HParams(eta=1e-4, eta_explore=0.01, gamma=0.95, sigma=0.01)
@@ -639,7 +297,7 @@ def study_bench(args):
   print(f"{'case':>16} {'algo':>12} {'M':>7} {'cap':>6} {'N end':>6} {'s/iter':>8} {'compile':>8} {'peak MiB':>9}")
   for name, env, grid, cfg, algo in plans:
     row = dict(case=name, device=device_name(), rollouts=cfg.rollouts, steps=cfg.steps,
-               **bench_one(env, grid, algo, cfg, hparams, args.max_active, timed))
+               **linear.bench_one(env, grid, algo, cfg, hparams, args.max_active, timed))
     rows.append(row)
     peak = row.get("peak_estimate")
     cap = "-" if row["active_capacity"] is None else str(row["active_capacity"])

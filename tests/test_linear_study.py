@@ -1,37 +1,34 @@
-"""scripts/linear_study.py (thesis Figs. 3.2–3.4, 4.4–4.9): argument validation before any
-compilation, and the small version of the §3.3 study end to end (what CI runs)."""
+"""The thesis's chapters 3–4 studies (scripts/linear_study.py, Figs. 3.2–3.4, 4.4–4.9):
+every invalid setting refused before anything compiles (the script's `main` with the
+library's runners replaced), the named RBF-grid learners (`dpp_jax.rbf_learners`), and
+the small version of the §3.3 study end to end (what CI runs)."""
 
-import importlib.util
 import json
 import os
+import runpy
 import subprocess
 import sys
 
 import pytest
 
+from dpp_jax.rbf_learners import active_capacity, parse_algos
+from dpp_jax.studies import linear
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(ROOT, "scripts", "linear_study.py")
 
 
-@pytest.fixture(scope="module")
-def study():
-  spec = importlib.util.spec_from_file_location("linear_study", SCRIPT)
-  module = importlib.util.module_from_spec(spec)
-  sys.modules["linear_study"] = module  # dataclasses resolve string annotations through it
-  spec.loader.exec_module(module)
-  return module
-
-
 @pytest.fixture
-def no_compile(study, monkeypatch):
-  """Fails the test if a study gets as far as running (compiling) a sweep."""
+def no_compile(monkeypatch):
+  """The script's `main`, failing the test if a study gets as far as running (compiling)
+  a sweep or a benchmark (`dpp_jax.studies.linear.run_reps`, `bench_one`)."""
 
   def refuse(*args, **kwargs):
     raise AssertionError("a sweep was compiled before the invalid setting was reported")
 
-  monkeypatch.setattr(study, "timed_sweep", refuse)
-  monkeypatch.setattr(study, "bench_one", refuse)
-  return study
+  monkeypatch.setattr(linear, "run_reps", refuse)
+  monkeypatch.setattr(linear, "bench_one", refuse)
+  return runpy.run_path(SCRIPT, run_name="linear_study")["main"]
 
 
 @pytest.mark.parametrize("argv, match", [
@@ -51,16 +48,16 @@ def no_compile(study, monkeypatch):
 ])
 def test_invalid_settings_raise_before_compilation(no_compile, tmp_path, argv, match):
   with pytest.raises(ValueError, match=match):
-    no_compile.main([*argv, "--out", str(tmp_path)])
+    no_compile([*argv, "--out", str(tmp_path)])
 
 
-def test_active_capacity_and_algorithm_names(study):
-  algos = study.parse_algos("sadpp, lspi,ludpp@10,lulspi@1,sadpp-dual")
+def test_active_capacity_and_algorithm_names():
+  algos = parse_algos("sadpp, lspi,ludpp@10,lulspi@1,sadpp-dual")
   assert [a.label for a in algos] == ["sadpp", "lspi", "ludpp@10", "lulspi@1", "sadpp-dual"]
   assert [a.family for a in algos] == ["dpp", "pi", "dpp", "pi", "dpp"]
-  assert study.active_capacity(729, 500, 100, 32768) == 729  # at most every RBF
-  assert study.active_capacity(3600, 2000, 1, 32768) == 2000  # at most samples × P_NNS
-  assert study.active_capacity(531441, 500, 1000, 32768) == 32768  # the cap
+  assert active_capacity(729, 500, 100, 32768) == 729  # at most every RBF
+  assert active_capacity(3600, 2000, 1, 32768) == 2000  # at most samples × P_NNS
+  assert active_capacity(531441, 500, 1000, 32768) == 32768  # the cap
 
 
 def test_fig3_2_small_runs(tmp_path):
