@@ -28,6 +28,7 @@ import os
 import sys
 import tempfile
 import warnings
+from typing import Any, NamedTuple
 
 from dpp_jax.xla_flags import configure_cpu
 
@@ -39,12 +40,13 @@ import numpy as np  # noqa: E402
 from dpp_jax import checkpoint as ckpt  # noqa: E402
 from dpp_jax import learners as learner_registry  # noqa: E402
 from dpp_jax.hparams import HParams, check_hparams_shapes  # noqa: E402
+from dpp_jax.learners.base import check_swept_fields  # noqa: E402
 from dpp_jax.presets import get_preset  # noqa: E402
 from dpp_jax.progress import LinePrinter, ProgressBar, wants_bar  # noqa: E402
 from dpp_jax.resources import check_run_fits  # noqa: E402
 from dpp_jax.results import metrics_rows, plot_learning_curves, write_csv, write_json  # noqa: E402
 from dpp_jax.sweep import SEED_LIMIT, make_sweep  # noqa: E402
-from dpp_jax.train import make_trainer  # noqa: E402
+from dpp_jax.train import TrainConfig, make_trainer  # noqa: E402
 
 HPARAM_FLAGS = {
   "eta": "eta",
@@ -254,101 +256,107 @@ def learner_options(args, env, preset, train_cfg) -> dict:
   return options
 
 
-def main(argv=None) -> int:
-  args = build_parser().parse_args(argv)
-  try:
-    _check_env_flags(args.env, _given_flags(argv))
-    preset = get_preset(args.preset, args.dof)
-    train_cfg = dataclasses.replace(
-      preset.train,
-      **{k: v for k, v in dict(iterations=args.iterations, rollouts=args.rollouts, steps=args.steps).items() if v is not None},
-      stop_at_success=args.stop_at_success, keep_best=args.keep_best,
-    )
-    grid, base = {}, preset.hparams
-    for flag, field in HPARAM_FLAGS.items():
-      values = getattr(args, field)
-      if values is None:
-        continue
-      if len(values) == 1:
-        base = base._replace(**{field: values[0]})
-      else:
-        grid[field] = values
-    _check_seeds(args.seed_offset, args.seeds)
-    sweep = make_sweep(base, range(args.seed_offset, args.seed_offset + args.seeds), grid)
-    env = build_env(args)
-    check_hparams_shapes(sweep.hparams, env.spec, batch_shape=(sweep.size,))
-    if args.env != "reacher" and args.steps is None:  # the preset's J is the reacher's
-      train_cfg = dataclasses.replace(train_cfg, steps=env.spec.horizon)
-    if args.algo not in learner_registry.LEARNERS:
-      raise ValueError(f"unknown algo {args.algo!r}; available: {', '.join(learner_registry.LEARNERS)}")
-    learner = learner_registry.make_learner(args.algo, env.spec, **learner_options(args, env, preset, train_cfg))
-    check_run_fits(train_cfg.iterations, train_cfg.rollouts, train_cfg.steps, env.spec.obs_size,
-                   capacity=_learner_capacity(learner), runs=sweep.size)
-    _check_outputs(args)
-  except (ValueError, TypeError) as e:
-    print(f"dpp-train: error: {e}", file=sys.stderr)
-    return 2
+class _Run(NamedTuple):
+  """What one `dpp-train` call trains, built and checked before anything compiles."""
 
-  trainer = make_trainer(env, learner, train_cfg)
-  T = train_cfg.iterations
-  labels = [", ".join(f"{k}={v:g}" for k, v in row.items()) or "default" for row in sweep.grid]
-  try:
-    chunk, checkpointer, meta, resumed = _setup_checkpoints(args, env, learner, trainer, train_cfg, sweep)
-  except (ValueError, FileNotFoundError, ckpt.CheckpointError) as e:
-    print(f"dpp-train: error: {e}", file=sys.stderr)
-    return 2
-  os.makedirs(args.out, exist_ok=True)
-  start = 0 if resumed is None else resumed.step
-  if not args.quiet:
-    print(f"dpp-train: {learner.name} on {env.spec.name}, {sweep.size} run(s) "
-          f"(T={T}, I={train_cfg.rollouts}, J={train_cfg.steps}), devices: {jax.devices()}")
-    if resumed is not None:
-      print(f"dpp-train: resuming from iteration {resumed.step} in {checkpointer.directory}")
-    print("dpp-train: compiling the training program (XLA); the first progress comes after it", flush=True)
-  for step, reason in () if resumed is None else resumed.skipped:
-    print(f"dpp-train: warning: skipped damaged checkpoint step {step}: {reason}", file=sys.stderr)
+  preset: Any
+  train_cfg: TrainConfig
+  sweep: Any
+  env: Any
+  learner: Any
 
+
+def _hparam_grid(args, base: HParams) -> tuple[HParams, dict]:
+  """(base, grid): a flag with one value replaces the preset's; a comma list is swept."""
+  grid = {}
+  for field in HPARAM_FLAGS.values():
+    values = getattr(args, field)
+    if values is None:
+      continue
+    if len(values) == 1:
+      base = base._replace(**{field: values[0]})
+    else:
+      grid[field] = values
+  return base, grid
+
+
+def _prepare(args, argv) -> _Run:
+  """Every check of the arguments, the environment, the learner and the run's memory.
+
+  Raises ValueError / TypeError with the message `main` prints; nothing is compiled yet."""
+  _check_env_flags(args.env, _given_flags(argv))
+  preset = get_preset(args.preset, args.dof)
+  given = dict(iterations=args.iterations, rollouts=args.rollouts, steps=args.steps)
+  train_cfg = dataclasses.replace(preset.train, **{k: v for k, v in given.items() if v is not None},
+                                  stop_at_success=args.stop_at_success, keep_best=args.keep_best)
+  base, grid = _hparam_grid(args, preset.hparams)
+  _check_seeds(args.seed_offset, args.seeds)
+  sweep = make_sweep(base, range(args.seed_offset, args.seed_offset + args.seeds), grid)
+  env = build_env(args)
+  check_hparams_shapes(sweep.hparams, env.spec, batch_shape=(sweep.size,))
+  if args.env != "reacher" and args.steps is None:  # the preset's J is the reacher's
+    train_cfg = dataclasses.replace(train_cfg, steps=env.spec.horizon)
+  if args.algo not in learner_registry.LEARNERS:
+    raise ValueError(f"unknown algo {args.algo!r}; available: {', '.join(learner_registry.LEARNERS)}")
+  learner = learner_registry.make_learner(args.algo, env.spec, **learner_options(args, env, preset, train_cfg))
+  check_swept_fields(learner, grid)
+  check_run_fits(train_cfg.iterations, train_cfg.rollouts, train_cfg.steps, env.spec.obs_size,
+                 capacity=_learner_capacity(learner), runs=sweep.size)
+  _check_outputs(args)
+  return _Run(preset, train_cfg, sweep, env, learner)
+
+
+def _announce(args, run: _Run, checkpointer, resumed) -> None:
+  if args.quiet:
+    return
+  cfg = run.train_cfg
+  print(f"dpp-train: {run.learner.name} on {run.env.spec.name}, {run.sweep.size} run(s) "
+        f"(T={cfg.iterations}, I={cfg.rollouts}, J={cfg.steps}), devices: {jax.devices()}")
+  if resumed is not None:
+    print(f"dpp-train: resuming from iteration {resumed.step} in {checkpointer.directory}")
+  print("dpp-train: compiling the training program (XLA); the first progress comes after it", flush=True)
+
+
+def _train(args, run: _Run, trainer, chunk, checkpointer, meta, resumed):
+  """(metrics, seconds, NonFiniteError or None): the whole run, resumed where it stopped."""
+  T, start = run.train_cfg.iterations, 0 if resumed is None else resumed.step
   progress = None
   if not args.quiet:
-    progress = ProgressBar(T, initial=start, desc="dpp-train") if (not args.no_progress and wants_bar(sys.stderr)) else LinePrinter()
+    bar = not args.no_progress and wants_bar(sys.stderr)
+    progress = ProgressBar(T, initial=start, desc="dpp-train") if bar else LinePrinter()
   if resumed is None:
-    state, history, seconds = jax.jit(jax.vmap(trainer.init))(sweep.keys, sweep.hparams), None, None
+    state, history, seconds = jax.jit(jax.vmap(trainer.init))(run.sweep.keys, run.sweep.hparams), None, None
   else:
     state, history, seconds = resumed.state, resumed.metrics, resumed.seconds
-  stopped = None
   try:
     result = ckpt.train_with_checkpoints(
-      trainer, state, sweep.hparams, T, chunk, checkpointer, progress, meta=meta, metrics=history, seconds=seconds,
-      on_nan=args.on_nan, donate=True)
-    metrics, seconds = result.metrics, result.seconds
+      trainer, state, run.sweep.hparams, T, chunk, checkpointer, progress, meta=meta, metrics=history,
+      seconds=seconds, on_nan=args.on_nan, donate=True)
+    return result.metrics, result.seconds, None
   except ckpt.NonFiniteError as e:
     if e.metrics is None:
       raise
-    stopped, metrics, seconds = e, e.metrics, e.seconds
+    return e.metrics, e.seconds, e
   finally:
     if progress is not None:
       progress.close()
     if checkpointer is not None:
       checkpointer.close()
 
-  hp_columns = {f: np.asarray(getattr(sweep.host_hparams, f)) for f in HParams._fields}
-  hp_columns = {f: v if v.ndim == 1 else v.reshape(v.shape[0], -1)[:, 0] for f, v in hp_columns.items()}
-  header, rows = metrics_rows(metrics, sweep.seeds, hp_columns, np.asarray(seconds))
-  write_csv(os.path.join(args.out, "metrics.csv"), header, rows)
-  plot_learning_curves(os.path.join(args.out, "learning_curve.png"), metrics, labels,
-                       title=f"{learner.name} on {env.spec.name}", success_threshold=env.spec.success_threshold)
-  success = np.asarray(metrics["success"], bool)
+
+def _summary(args, run: _Run, metrics, seconds, checkpointer, resumed) -> dict:
+  """summary.json's content: the run's configuration and its success rates."""
+  learner, success = run.learner, np.asarray(metrics["success"], bool)
   ever = success.any(axis=1)
   first = np.where(ever, success.argmax(axis=1), -1)
-  nan_runs = np.asarray(metrics["nan"], bool).any(axis=1)
   summary = {
-    "algo": learner.name, "env": env.spec.name, "preset": args.preset,
-    "train_config": dataclasses.asdict(train_cfg), "learner_config": dataclasses.asdict(learner.config),
-    "runs": sweep.size, "seconds": seconds[-1],
+    "algo": learner.name, "env": run.env.spec.name, "preset": args.preset,
+    "train_config": dataclasses.asdict(run.train_cfg), "learner_config": dataclasses.asdict(learner.config),
+    "runs": run.sweep.size, "seconds": seconds[-1],
     "success_ever_rate": float(ever.mean()), "success_final_rate": float(success[:, -1].mean()),
     "first_success_iteration_mean": float(first[ever].mean()) if ever.any() else None,
     "final_test_reward_mean": float(np.asarray(metrics["test_reward"])[:, -1].mean()),
-    "nan_runs": int(nan_runs.sum()),
+    "nan_runs": int(np.asarray(metrics["nan"], bool).any(axis=1).sum()),
     "iterations_done": int(seconds.shape[0]),
     "checkpoint_dir": None if checkpointer is None else checkpointer.directory,
     "resumed_from": None if resumed is None else resumed.step,
@@ -360,24 +368,70 @@ def main(argv=None) -> int:
     summary["dictionary_full_runs"] = int(np.asarray(metrics["dictionary_full"], bool).any(axis=1).sum())
   if "active_full" in metrics:  # LUDPP / LU-LSPI: the active set's capacity
     summary["active_set_full_runs"] = int(np.asarray(metrics["active_full"], bool).any(axis=1).sum())
-  write_json(os.path.join(args.out, "summary.json"), summary)
-  print(f"dpp-train: success ever {ever.mean():.0%}, at the final iteration {success[:, -1].mean():.0%}; "
-        f"wrote {args.out}/metrics.csv, learning_curve.png and summary.json ({seconds[-1]:.1f}s)")
+  return summary
+
+
+def _write_outputs(args, run: _Run, metrics, seconds) -> None:
+  """metrics.csv and learning_curve.png in --out."""
+  hp_columns = {f: np.asarray(getattr(run.sweep.host_hparams, f)) for f in HParams._fields}
+  hp_columns = {f: v if v.ndim == 1 else v.reshape(v.shape[0], -1)[:, 0] for f, v in hp_columns.items()}
+  header, rows = metrics_rows(metrics, run.sweep.seeds, hp_columns, np.asarray(seconds))
+  write_csv(os.path.join(args.out, "metrics.csv"), header, rows)
+  labels = [", ".join(f"{k}={v:g}" for k, v in row.items()) or "default" for row in run.sweep.grid]
+  plot_learning_curves(os.path.join(args.out, "learning_curve.png"), metrics, labels,
+                       title=f"{run.learner.name} on {run.env.spec.name}",
+                       success_threshold=run.env.spec.success_threshold)
+
+
+def _report(args, run: _Run, summary: dict, stopped) -> int:
+  """The closing lines (stdout; warnings and errors on stderr) and the exit code."""
+  print(f"dpp-train: success ever {summary['success_ever_rate']:.0%}, at the final iteration "
+        f"{summary['success_final_rate']:.0%}; wrote {args.out}/metrics.csv, learning_curve.png and "
+        f"summary.json ({summary['seconds']:.1f}s)")
   if "best_policy_success_final_rate" in summary:
     print(f"dpp-train: the best-policy snapshot (--keep-best, TrainState.best) succeeds in "
           f"{summary['best_policy_success_final_rate']:.0%} of runs at the last iteration")
+  capacity = getattr(run.learner.config, "capacity", None)
   if summary.get("dictionary_full_runs"):
-    print(f"dpp-train: warning: the dictionary filled up (capacity {learner.config.capacity}) in "
+    print(f"dpp-train: warning: the dictionary filled up (capacity {capacity}) in "
           f"{summary['dictionary_full_runs']} run(s); later candidates were not added", file=sys.stderr)
   if summary.get("active_set_full_runs"):
-    print(f"dpp-train: warning: the active set filled up (--active-capacity {learner.config.capacity}) in "
+    print(f"dpp-train: warning: the active set filled up (--active-capacity {capacity}) in "
           f"{summary['active_set_full_runs']} run(s); later RBFs were not activated", file=sys.stderr)
   if stopped is not None:
     print(f"dpp-train: error: {stopped}", file=sys.stderr)
-  if nan_runs.any():
-    print(f"dpp-train: error: NaN/Inf appeared in {int(nan_runs.sum())} run(s) "
+  if summary["nan_runs"]:
+    print(f"dpp-train: error: NaN/Inf appeared in {summary['nan_runs']} run(s) "
           f"(see the 'nan' column of metrics.csv); their results are not valid", file=sys.stderr)
-  return 3 if (nan_runs.any() or stopped is not None) else 0
+  return 3 if (summary["nan_runs"] or stopped is not None) else 0
+
+
+def main(argv=None) -> int:
+  """`dpp-train`: check everything, train (resuming from checkpoints), write and report.
+
+  Exit codes: 0 success, 2 invalid arguments (nothing compiled), 3 NaN/Inf in a run."""
+  args = build_parser().parse_args(argv)
+  try:
+    run = _prepare(args, argv)
+  except (ValueError, TypeError) as e:
+    print(f"dpp-train: error: {e}", file=sys.stderr)
+    return 2
+  trainer = make_trainer(run.env, run.learner, run.train_cfg)
+  try:
+    chunk, checkpointer, meta, resumed = _setup_checkpoints(args, run.env, run.learner, trainer, run.train_cfg,
+                                                            run.sweep)
+  except (ValueError, FileNotFoundError, ckpt.CheckpointError) as e:
+    print(f"dpp-train: error: {e}", file=sys.stderr)
+    return 2
+  os.makedirs(args.out, exist_ok=True)
+  _announce(args, run, checkpointer, resumed)
+  for step, reason in () if resumed is None else resumed.skipped:
+    print(f"dpp-train: warning: skipped damaged checkpoint step {step}: {reason}", file=sys.stderr)
+  metrics, seconds, stopped = _train(args, run, trainer, chunk, checkpointer, meta, resumed)
+  _write_outputs(args, run, metrics, seconds)
+  summary = _summary(args, run, metrics, seconds, checkpointer, resumed)
+  write_json(os.path.join(args.out, "summary.json"), summary)
+  return _report(args, run, summary, stopped)
 
 
 def _setup_checkpoints(args, env, learner, trainer, train_cfg, sweep):

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dpp_jax.hparams import HParams, check_hparams_shapes, run_dtype, validate_hparams
+from dpp_jax.learners.base import check_swept_fields
 
 
 class Sweep(NamedTuple):
@@ -86,7 +87,7 @@ def _check_distinct(name: str, values: np.ndarray, dtype) -> None:
 
 
 def make_sweep(base: HParams, seeds: Iterable[int], grid: Mapping[str, Sequence[float]] | None = None, *,
-               spec=None) -> Sweep:
+               spec=None, learner=None) -> Sweep:
   """The Cartesian product of `grid` values × seeds, on top of `base`.
 
   Args:
@@ -95,10 +96,12 @@ def make_sweep(base: HParams, seeds: Iterable[int], grid: Mapping[str, Sequence[
     grid: field name -> list of distinct values, e.g. ``{"eta": [1e-3, 1e-2], "tol": [0.025]}``.
     spec: the environment's `EnvSpec`, if known: bandwidth lengths are checked against
       it (`check_hparams_shapes`).
+    learner: the `Learner` the sweep is for, if known: a grid over a field it does not
+      read (`Learner.hparam_fields`, `learners.base.check_swept_fields`) is refused.
 
   Raises:
-    ValueError: unknown field, empty list, duplicate values, a seed outside uint32, a
-      shape that does not fit, or any value out of range in float64 or in the run's
+    ValueError: unknown field, a field `learner` does not read, empty list, duplicate
+      values, a seed outside uint32, a shape that does not fit, or any value out of range in float64 or in the run's
       dtype (before tracing).
   """
   grid = dict(grid or {})
@@ -107,6 +110,8 @@ def make_sweep(base: HParams, seeds: Iterable[int], grid: Mapping[str, Sequence[
       raise ValueError(f"unknown hyperparameter {name!r}; known: {', '.join(HParams._fields)}")
     if len(values) == 0:
       raise ValueError(f"hyperparameter {name!r} has an empty list of values")
+  if learner is not None:
+    check_swept_fields(learner, grid)
   seeds = check_seeds(seeds)
   if not isinstance(base, HParams):
     raise TypeError(f"base must be dpp_jax.HParams, got {type(base).__name__}")

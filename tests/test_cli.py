@@ -46,6 +46,8 @@ def test_small_sweep_writes_metrics_plot_and_summary(tmp_path, capsys):
     (["--dof", "41"], "dof"),
     (["--eta", "nan"], "eta"),
     (["--iterations", "0"], "iterations"),
+    (["--algo", "klspi", "--eta", "0.01,0.1"], "eta: not a hyperparameter of klspi"),
+    (["--algo", "kdpp", "--beta", "0.5,1"], "beta: not a hyperparameter of kdpp"),
   ],
 )
 def test_bad_input_exits_2_naming_the_parameter(tmp_path, capsys, args, needle):

@@ -15,6 +15,13 @@ dictionary from the new samples only (§5.1.3) and report the Bellman error over
 `snapshot(state)` returns what `preferences` needs of a state and nothing more (the
 kernel learners drop their C × C Gram and factor); the loop keeps the snapshot of the
 best test so far when `TrainConfig.keep_best` is set. The default keeps the whole state.
+
+`hparam_fields` names the `HParams` fields the learner reads (the training loop adds
+`LOOP_FIELDS`: η_explore of the exploration policy). All learners share one `HParams`
+pytree, so that one vmapped sweep takes any learner; a grid over a field the chosen learner
+does not read would run identical copies, so `check_swept_fields` (called by `make_sweep`
+and `dpp-train`) refuses it. ``None`` (a learner that does not declare its fields) skips
+the check.
 """
 
 from __future__ import annotations
@@ -29,6 +36,22 @@ class Learner(NamedTuple):
   fit: Callable[..., tuple[Any, dict]]
   config: Any  # static configuration (a frozen dataclass), saved beside checkpoints
   snapshot: Callable[[Any], Any] | None = None  # state -> the part `preferences` reads
+  hparam_fields: tuple[str, ...] | None = None  # HParams fields init/preferences/fit read
+
+
+# What the training loop itself reads of HParams (the exploration policy, eq. 5.9).
+LOOP_FIELDS = ("eta_explore",)
+
+
+def check_swept_fields(learner: Learner, names) -> None:
+  """ValueError when a swept hyperparameter is one that `learner` (and the loop) never reads."""
+  if learner.hparam_fields is None:
+    return
+  used = set(learner.hparam_fields) | set(LOOP_FIELDS)
+  unused = [n for n in names if n not in used]
+  if unused:
+    raise ValueError(f"{', '.join(unused)}: not a hyperparameter of {learner.name} (it reads "
+                     f"{', '.join(sorted(used))}); sweeping it would run identical copies")
 
 
 def policy_snapshot(learner: Learner, state):

@@ -463,6 +463,7 @@ def deep_learner(spec: EnvSpec, config: DeepConfig, *, optimizer=None, network: 
     preferences=functools.partial(preferences, **bound),
     fit=functools.partial(fit, optimizer=optimizer, **bound),
     config=config,
+    hparam_fields=("gamma", "learning_rate") + (("eta",) if config.target == "dpp" else ()),
   )
 
 

@@ -569,5 +569,8 @@ def kernel_learner(spec: EnvSpec, config: KernelConfig, *, target: Target, updat
     A `Learner` whose state is a `KernelState`.
   """
   ks = kernel_spec(spec, config, target, update)
+  fields = ("gamma", "sigma", "tol", "state_bandwidth", "action_bandwidth")
+  fields += ("eta",) if target == "dpp" else ()
+  fields += ("beta",) if update == "iterative" else ()
   return Learner(name=name, init=functools.partial(init, ks), preferences=functools.partial(preferences, ks),
-                 fit=functools.partial(fit, ks), config=config, snapshot=policy_part)
+                 fit=functools.partial(fit, ks), config=config, snapshot=policy_part, hparam_fields=fields)
