@@ -75,7 +75,7 @@ for s in "$@"; do
                     --action-bandwidth 11.43 --seeds "${READING_SEEDS:-100}" --seed-offset 100 \
                     --json /tmp/res/reading_kdpp.jsonl --save-metrics /tmp/res/reading_npz ;;
     # A screen on the choosing seeds 0–9: the thesis reading against the default preset's choices.
-    reading_screen) stage reading_screen 280 python3 scripts/reading_study.py --algos kdpp --dofs "${READING_DOFS:-10}" \
+    reading_screen) stage reading_screen 280 python3 scripts/reading_study.py --algos kdpp --dofs "${SCREEN_DOFS:-10}" \
                       --angles relative --regularizer sigma2 --prior zero,mean --eta-explore 0.01,0.03 \
                       --action-bandwidth 1,11.43 --state-bandwidth 0.7,1 --tol 0.05,0.2 --sigma 0.1,0.001 --seeds 10 \
                       --json /tmp/res/reading_screen.jsonl ;;
