@@ -9,7 +9,15 @@ the update rule (Table 5.1: update type and KL term):
   LSPI (Lagoudakis & Parr 2003, LSTD-Q): π_k = greedy(Q_k); one-shot
     θ_{k+1} = (Φᵀ(Φ − γΦ'_π) + σ²N I)⁻¹Φᵀr, with Φ'_π[n] = φ(s'_n, π_k(s'_n)).
   LSPE (Nedić & Bertsekas 2003; §5.2.1, "iterative"): θ_{k+1} = θ_k + β A⁻¹B with
-    A = ΦᵀΦ + σ²N I and B = Φᵀ(r + γ max_a Q_k(s', a) − Q_k(s, a)).
+    A = ΦᵀΦ + σ²N I and B = Φᵀ(r + γ max_a Q_k(s', a) − Q_k(s, a)) − σ²N θ_k (the negative
+    gradient of the ridge loss at θ_k, so θ_{k+1} = θ_k + β(θ* − θ_k), θ* the ridge fit).
+
+One iteration (`fit`): Ψ_k at the reused samples (`all_preferences`), the rule's
+per-sample targets (`rule_targets`), the least-squares solution θ* (`solve`: `ridge_weights`
+or `lstd_weights`, both through `solvers.masked_solve`), the update type (`update`), the NaN
+guard (`guard`) and the metrics (`fit_residual`, `bellman_error`). `linear_learner` binds
+these module-level functions to a static `LinearSpec` with `functools.partial`, as
+`dpp_jax.learners.kernel` does.
 
 Conventions:
   - The regulariser is σ²·N·I with N the number of valid samples in the buffer (Alg. 4
@@ -50,8 +58,9 @@ approximation", Discrete Event Dyn. Syst. 13; Azar, Gómez & Kappen (2012), JMLR
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
-from typing import Callable, Literal, NamedTuple
+from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -89,11 +98,21 @@ def rule_targets(rule: Rule, psi_tm1, a_tm1, r_t, psi_t, hparams: HParams):
   if rule == "sadpp":
     return jax.vmap(operators.dpp_target, in_axes=(0, 0, 0, None, 0, None))(psi_tm1, a_tm1, r_t, gamma, psi_t, eta)
   if rule == "lspe":
-    q_sa = jnp.take_along_axis(psi_tm1, a_tm1[:, None], axis=1)[:, 0]
-    return r_t + gamma * jnp.max(psi_t, axis=1) - q_sa
+    return r_t + gamma * jnp.max(psi_t, axis=1) - at_action(psi_tm1, a_tm1)
   if rule == "lspi":
     return jax.vmap(operators.greedy_action)(psi_t).astype(jnp.int32)
   raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+
+
+def at_action(psi, action):
+  """[N] Ψ(s_n, a_n) from [N, A] Ψ(s_n, ·) and [N] int actions."""
+  return jnp.take_along_axis(psi, action[:, None], axis=1)[:, 0]
+
+
+def regularizer(w, hparams: HParams):
+  """λ = σ²·N, N = Σ_n w_n the number of reused samples (Alg. 4 line 13, Alg. 5 line 12;
+  the 1/N-normalised loss of eq. 3.22 multiplied by N)."""
+  return hparams.sigma**2 * jnp.sum(w)
 
 
 def state_values(rule: Rule, psi, eta):
@@ -188,11 +207,46 @@ class DualState(NamedTuple):
   axis_features: jax.Array
 
 
-# The two representations ----------------------------------------------------------------
+# Static spec ------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class LinearSpec:
+  """Everything static the functions below need: the update rule and the configuration
+  (the grid, which solver form, the dual's sample capacity).
+
+  Attributes:
+    rule: ``"sadpp"``, ``"lspi"`` or ``"lspe"``.
+    config: the `LinearConfig`.
+  """
+
+  rule: Rule
+  config: LinearConfig
+
+  @property
+  def grid(self) -> RBFGrid:
+    return self.config.grid
+
+  @property
+  def dual(self) -> bool:
+    """The dual (Woodbury / push-through) form: α over the samples instead of θ."""
+    return self.config.solver == "dual"
+
+
+def linear_spec(rule: Rule, spec: EnvSpec, config: LinearConfig) -> LinearSpec:
+  """The `LinearSpec` of an update rule, an environment spec and a configuration (checks
+  the rule and that the grid was built for `spec`)."""
+  if rule not in RULES:
+    raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+  config.grid.check_spec(spec)
+  return LinearSpec(rule=rule, config=config)
 
 
 def _dtype():
   return jnp.result_type(float)
+
+
+# The two representations: Ψ = φᵀθ (primal) or Σ_n α_n φᵀφ(x_n) (dual) ---------------------
 
 
 def chunk_rows(buffer: Buffer, batch_size: int) -> int:
@@ -201,7 +255,8 @@ def chunk_rows(buffer: Buffer, batch_size: int) -> int:
 
 
 def accumulate_system(phi_fn, num_features: int, buffer: Buffer, chunk: int, target, next_action=None, gamma=None):
-  """A = Σ_n w_n φ_n ψ_nᵀ and b = Σ_n w_n t_n φ_n over the buffer, in chunks of rows.
+  """A = Σ_n w_n φ_n ψ_nᵀ and b = Σ_n w_n t_n φ_n over the buffer, in chunks of rows
+  (Alg. 4 lines 13–14, Alg. 5 lines 12–13; the LSTD-Q matrix with ψ_n ≠ φ_n).
 
   ψ_n = φ_n (ridge) or φ_n − γ φ(s'_n, π_n) (LSTD-Q, when ``next_action`` is given).
   Only the chunks holding valid rows run.
@@ -233,94 +288,199 @@ def accumulate_system(phi_fn, num_features: int, buffer: Buffer, chunk: int, tar
   return jax.lax.fori_loop(0, num_chunks, body, zero)
 
 
-class _Ops(NamedTuple):
-  """What a representation offers the update rules (all pure)."""
-
-  init: Callable  # () -> state
-  prefs: Callable  # (state, obs [N, d_s], batch_size=None) -> [N, A]
-  ridge: Callable  # (state, buffer, chunk, y [C], reg) -> weights
-  lstd: Callable  # (state, buffer, chunk, next_action [C], gamma, reg) -> weights
-  weights: Callable  # state -> weights (θ or α, aligned with the buffer rows)
-  with_weights: Callable  # (state, buffer, weights) -> state
+def dense_rows(grid: RBFGrid):
+  """(obs [B, d_s], action [B]) -> [B, M] dense φ(s_n, a_n) (eq. 4.4), for `accumulate_system`."""
+  return jax.vmap(functools.partial(features.dense_features, grid))
 
 
-def primal_ops(grid: RBFGrid) -> _Ops:
-  """θ ∈ R^M with dense features (see the module docstring)."""
+def init_state(ls: LinearSpec) -> PrimalState | DualState:
+  """θ_0 = 0 (module docstring): a zero θ, or an empty sample store with α = 0."""
+  if not ls.dual:
+    return PrimalState(theta=jnp.zeros((ls.grid.size,), _dtype()))
+  grid, capacity, dtype = ls.grid, ls.config.capacity, _dtype()
+  return DualState(
+    obs=jnp.zeros((capacity, grid.obs_size), dtype),
+    action=jnp.zeros((capacity,), jnp.int32),
+    weight=jnp.zeros((capacity,), dtype),
+    alpha=jnp.zeros((capacity,), dtype),
+    action_weights=jnp.zeros((capacity, grid.num_actions), dtype),
+    axis_features=features.state_axis_feature_stack(grid, jnp.zeros((capacity, grid.obs_size), dtype)),
+  )
 
-  def init():
-    return PrimalState(theta=jnp.zeros((grid.size,), _dtype()))
 
-  phi_fn = jax.vmap(lambda o, a: features.dense_features(grid, o, a))
+def all_preferences(ls: LinearSpec, state, obs, batch_size=None):
+  """[N, A] Ψ_k(s_n, ·) (Alg. 4 lines 6–7): φ(s_n, ·)ᵀθ by axis contractions (primal), or
+  Σ_m α_m φ(s_n, ·)ᵀφ(x_m) = K_s(s_n, S) @ (α·k_a) with the separable Gram (dual, eq. 5.2's
+  φ(x)ᵀΦᵀ(·)). ``batch_size`` bounds the primal's memory; the dual needs the [N, C] Gram
+  whole for its solve anyway."""
+  if not ls.dual:
+    return map_rows(lambda o: features.contract(ls.grid, state.theta, o), obs, batch_size)
+  k_s = features.axis_gram_product(features.state_axis_feature_stack(ls.grid, obs), state.axis_features)
+  return jnp.matmul(k_s, state.action_weights, precision=HIGHEST)
 
-  def prefs(state, obs, batch_size=None):
-    return map_rows(lambda o: features.contract(grid, state.theta, o), obs, batch_size)
 
-  def ridge(state, buffer, chunk, y, reg):
-    a, b = accumulate_system(phi_fn, grid.size, buffer, chunk, y)
+def padded(ls: LinearSpec, buffer: Buffer):
+  """The dual form's rows: the buffer's samples padded to the static capacity C, and their
+  weights w_n (0 on empty and padded rows)."""
+  extra = ls.config.capacity - buffer.capacity
+  if extra < 0:
+    raise ValueError(f"capacity={ls.config.capacity} is out of range: allowed >= the buffer capacity {buffer.capacity}")
+  pad = lambda x: jnp.pad(x, [(0, extra)] + [(0, 0)] * (x.ndim - 1))  # noqa: E731
+  w = valid_weights(buffer, buffer.data.reward.dtype)
+  return jax.tree.map(pad, buffer.data), pad(w)
+
+
+def ridge_weights(ls: LinearSpec, buffer: Buffer, chunk: int, y, reg):
+  """The ridge fit to targets y (`y` [capacity], 0 on invalid rows), eq. 3.23 and Alg. 4
+  lines 13–15: θ = (ΦᵀWΦ + λI)⁻¹ΦᵀWy (primal), or its Woodbury form (eq. 5.2)
+  α = (WKW + λI)⁻¹Wy, K = ΦΦᵀ (dual). One `solvers.masked_solve` (Cholesky).
+
+  Returns:
+    θ [M] (primal) or α [C] (dual, aligned with the padded buffer rows).
+  """
+  if not ls.dual:
+    a, b = accumulate_system(dense_rows(ls.grid), ls.grid.size, buffer, chunk, y)
     return masked_solve(a, b, None, reg).x
+  data, w = padded(ls, buffer)
+  k = features.sample_gram(ls.grid, data.obs, data.action, data.obs, data.action)
+  y = jnp.pad(y, (0, ls.config.capacity - buffer.capacity))
+  return masked_solve(k, y, w, reg, symmetric=True).x
 
-  def lstd(state, buffer, chunk, next_action, gamma, reg):
-    a, b = accumulate_system(phi_fn, grid.size, buffer, chunk, buffer.data.reward, next_action, gamma)
+
+def lstd_weights(ls: LinearSpec, buffer: Buffer, chunk: int, next_action, gamma, reg):
+  """LSTD-Q of the policy π (`next_action` [capacity] = π(s'_n); Lagoudakis & Parr 2003):
+  θ = (ΦᵀW(Φ − γΦ'_π) + λI)⁻¹ΦᵀWr (primal), or by the push-through identity
+  α = ((K − γK'_π)W + λI)⁻¹r (dual, module docstring). One `solvers.masked_solve` (LU).
+
+  Returns:
+    θ [M] (primal) or α [C] (dual).
+  """
+  if not ls.dual:
+    a, b = accumulate_system(dense_rows(ls.grid), ls.grid.size, buffer, chunk, buffer.data.reward, next_action, gamma)
     return masked_solve(a, b, None, reg, symmetric=False).x
-
-  return _Ops(init, prefs, ridge, lstd, lambda s: s.theta, lambda s, buffer, theta: PrimalState(theta))
-
-
-def dual_ops(grid: RBFGrid, capacity: int) -> _Ops:
-  """α over the stored samples with the exact separable Gram (see the module docstring)."""
-  d_s = grid.obs_size
-
-  def init():
-    dtype = _dtype()
-    return DualState(
-      obs=jnp.zeros((capacity, d_s), dtype),
-      action=jnp.zeros((capacity,), jnp.int32),
-      weight=jnp.zeros((capacity,), dtype),
-      alpha=jnp.zeros((capacity,), dtype),
-      action_weights=jnp.zeros((capacity, grid.num_actions), dtype),
-      axis_features=features.state_axis_feature_stack(grid, jnp.zeros((capacity, d_s), dtype)),
-    )
-
-  def prefs(state, obs, batch_size=None):
-    del batch_size  # the [N, C] Gram is needed whole by the solve anyway
-    k_s = features.axis_gram_product(features.state_axis_feature_stack(grid, obs), state.axis_features)
-    return jnp.matmul(k_s, state.action_weights, precision=HIGHEST)
-
-  def padded(buffer: Buffer):
-    extra = capacity - buffer.capacity
-    if extra < 0:
-      raise ValueError(f"capacity={capacity} is out of range: allowed >= the buffer capacity {buffer.capacity}")
-    pad = lambda x: jnp.pad(x, [(0, extra)] + [(0, 0)] * (x.ndim - 1))  # noqa: E731
-    w = valid_weights(buffer, buffer.data.reward.dtype)
-    return jax.tree.map(pad, buffer.data), pad(w)
-
-  def ridge(state, buffer, chunk, y, reg):
-    data, w = padded(buffer)
-    k = features.sample_gram(grid, data.obs, data.action, data.obs, data.action)
-    y = jnp.pad(y, (0, capacity - buffer.capacity))
-    return masked_solve(k, y, w, reg, symmetric=True).x
-
-  def lstd(state, buffer, chunk, next_action, gamma, reg):
-    data, w = padded(buffer)
-    next_action = jnp.pad(next_action, (0, capacity - buffer.capacity))
-    k = features.sample_gram(grid, data.obs, data.action, data.obs, data.action)
-    k_next = features.sample_gram(grid, data.next_obs, next_action, data.obs, data.action)
-    return masked_solve(k - gamma * k_next, data.reward, w, reg, symmetric=False).x
-
-  def with_weights(state, buffer, alpha):
-    data, w = padded(buffer)
-    alpha = alpha * w
-    k_a = features.action_gram_all(grid, data.action, alpha.dtype)  # [A, C]
-    stack = features.state_axis_feature_stack(grid, data.obs)
-    return DualState(data.obs, data.action, w, alpha, alpha[:, None] * k_a.T, stack)
-
-  def weights(state):
-    return state.alpha
-
-  return _Ops(init, prefs, ridge, lstd, weights, with_weights)
+  data, w = padded(ls, buffer)
+  next_action = jnp.pad(next_action, (0, ls.config.capacity - buffer.capacity))
+  k = features.sample_gram(ls.grid, data.obs, data.action, data.obs, data.action)
+  k_next = features.sample_gram(ls.grid, data.next_obs, next_action, data.obs, data.action)
+  return masked_solve(k - gamma * k_next, data.reward, w, reg, symmetric=False).x
 
 
-# The learners -----------------------------------------------------------------------------
+def weights(ls: LinearSpec, state):
+  """θ (primal) or α (dual): what `solve` and `update` act on."""
+  return state.alpha if ls.dual else state.theta
+
+
+def with_weights(ls: LinearSpec, state, buffer: Buffer, new_weights):
+  """The state holding `new_weights`: θ (primal); α on the buffer's samples, which the dual
+  state stores with their cached action weights α_n·φ_a(a_n)ᵀφ_a(·) and axis features."""
+  if not ls.dual:
+    return PrimalState(new_weights)
+  data, w = padded(ls, buffer)
+  alpha = new_weights * w
+  k_a = features.action_gram_all(ls.grid, data.action, alpha.dtype)  # [A, C]
+  stack = features.state_axis_feature_stack(ls.grid, data.obs)
+  return DualState(data.obs, data.action, w, alpha, alpha[:, None] * k_a.T, stack)
+
+
+# The stages of one fit ----------------------------------------------------------------------
+
+
+def solve(ls: LinearSpec, state, buffer: Buffer, chunk: int, psi_tm1, quantity, w, reg, hp: HParams):
+  """θ* = A⁻¹B of the iteration (Table 5.1 and §5.2.1: the least-squares solution), from
+  `rule_targets`' per-sample `quantity`:
+    SADPP: the ridge fit to y = OΨ_k (eq. 3.23, Alg. 4 lines 13–15);
+    LSPE:  the ridge fit to y = r + γ max_a Q_k(s', a) (the TD error plus Q_k(s, a));
+    LSPI:  the LSTD-Q fixed point of π_k = greedy(Q_k) (`quantity` holds π_k(s'_n)).
+  """
+  if ls.rule == "sadpp":
+    return ridge_weights(ls, buffer, chunk, quantity * w, reg)
+  if ls.rule == "lspe":
+    q_sa = at_action(psi_tm1, buffer.data.action)
+    return ridge_weights(ls, buffer, chunk, (quantity + q_sa) * w, reg)
+  return lstd_weights(ls, buffer, chunk, quantity, hp.gamma, reg)
+
+
+def update(ls: LinearSpec, state, solution, hp: HParams):
+  """The update type of Table 5.1. One-shot (SADPP, LSPI): θ_{k+1} = θ*. Iterative (LSPE,
+  §5.2.1): θ_{k+1} = θ_k + β·A⁻¹B with A = ΦᵀΦ + λI and B = Φᵀ(y − Φθ_k) − λθ_k (the
+  negative gradient of the ridge loss at θ_k), i.e. θ_k + β(θ* − θ_k) — the kernel KLSPE's
+  update (`learners.kernel.update`, "iterative"). In the dual form θ_k = ΦᵀWα_k, so the same
+  line acts on α (module docstring)."""
+  if ls.rule != "lspe":
+    return solution
+  old = weights(ls, state)
+  return old + hp.beta * (solution - old)
+
+
+def guard(ls: LinearSpec, state, buffer: Buffer, new_weights):
+  """NaN guard: the state with `new_weights` if every weight is finite, else `state`.
+
+  Returns:
+    (the new state, bool [] finite).
+  """
+  finite = jnp.all(jnp.isfinite(new_weights))
+  candidate = with_weights(ls, state, buffer, jnp.where(finite, new_weights, 0.0))
+  return jax.tree.map(lambda new, old: jnp.where(finite, new, old), candidate, state), finite
+
+
+def fit_residual(ls: LinearSpec, new_state, buffer: Buffer, chunk: int, psi_t, quantity, w, hp: HParams):
+  """RMS over the reused samples of Ψ_{k+1}(s_n, a_n) − t_n, t_n the target of the fit:
+  OΨ_k (SADPP), r + γ max_a Q_k(s', a) (LSPE), r + γQ_{k+1}(s', π_k(s')) (LSPI: the TD
+  error of the LSTD-Q fixed point)."""
+  data = buffer.data
+  fitted = at_action(all_preferences(ls, new_state, data.obs, chunk), data.action)
+  if ls.rule == "sadpp":
+    target = quantity
+  elif ls.rule == "lspe":
+    target = data.reward + hp.gamma * jnp.max(psi_t, axis=1)
+  else:
+    q_next = at_action(all_preferences(ls, new_state, data.next_obs, chunk), quantity)
+    target = data.reward + hp.gamma * q_next
+  return rms(jnp.where(w > 0, fitted - target, 0.0), w)
+
+
+def bellman_error(ls: LinearSpec, new_state, state, batch: Transitions, hp: HParams):
+  """Eq. 5.10 over the iteration's new samples: mean |V_{k+1}(s) − (r + γV_k(s'))|, V = L_ηΨ
+  (eq. 3.11) for SADPP, max_a Q for LSPI/LSPE."""
+  return mean_bellman_error(ls.rule, all_preferences(ls, new_state, batch.obs), batch.reward,
+                            all_preferences(ls, state, batch.next_obs), hp)
+
+
+# The learner's functions -------------------------------------------------------------------
+
+
+def init(ls: LinearSpec, key, hparams: HParams):
+  """θ_0 = 0 (see the module docstring)."""
+  del key, hparams
+  return init_state(ls)
+
+
+def preferences(ls: LinearSpec, state, hparams: HParams, obs):
+  """[A] Ψ(s, ·) (SADPP) or Q(s, ·) (LSPI, LSPE) of one observation."""
+  del hparams
+  return all_preferences(ls, state, obs[None])[0]
+
+
+def fit(ls: LinearSpec, state, buffer: Buffer, batch: Transitions, hparams: HParams):
+  """One iteration k: Ψ_k at the reused samples, the rule's targets (`rule_targets`), the
+  solve θ* (`solve`), the update (`update`), the NaN guard (`guard`), the metrics."""
+  data = buffer.data
+  w = valid_weights(buffer, data.reward.dtype)
+  reg = regularizer(w, hparams)
+  if ls.dual and buffer.capacity > ls.config.capacity:
+    raise ValueError(f"capacity={ls.config.capacity} is out of range: allowed >= the buffer capacity {buffer.capacity}")
+  chunk = chunk_rows(buffer, batch.action.shape[0])
+  psi_tm1 = all_preferences(ls, state, data.obs, chunk)  # [C, A] Ψ_k at the reused samples
+  psi_t = all_preferences(ls, state, data.next_obs, chunk)
+  quantity = rule_targets(ls.rule, psi_tm1, data.action, data.reward, psi_t, hparams)
+  new_weights = update(ls, state, solve(ls, state, buffer, chunk, psi_tm1, quantity, w, reg, hparams), hparams)
+  new_state, finite = guard(ls, state, buffer, new_weights)
+  metrics = {
+    "bellman_error": bellman_error(ls, new_state, state, batch, hparams),
+    "fit_residual": fit_residual(ls, new_state, buffer, chunk, psi_t, quantity, w, hparams),
+    "nan": ~finite,
+  }
+  return new_state, metrics
 
 
 def _make_config(config, overrides) -> LinearConfig:
@@ -330,7 +490,8 @@ def _make_config(config, overrides) -> LinearConfig:
 
 
 def linear_learner(rule: Rule, spec: EnvSpec, config: LinearConfig | None = None, **overrides) -> Learner:
-  """Builds SADPP, LSPI or LSPE on an RBF grid (see the module docstring).
+  """Builds SADPP, LSPI or LSPE on an RBF grid: binds the functions above to a static
+  `LinearSpec` (see the module docstring).
 
   Args:
     rule: ``"sadpp"``, ``"lspi"`` or ``"lspe"``.
@@ -350,65 +511,9 @@ def linear_learner(rule: Rule, spec: EnvSpec, config: LinearConfig | None = None
   if rule not in RULES:
     raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
   config = _make_config(config, overrides)
-  grid = config.grid
-  grid.check_spec(spec)
-  ops = primal_ops(grid) if config.solver == "primal" else dual_ops(grid, config.capacity)
-
-  def init(key, hparams: HParams):
-    del key, hparams  # θ_0 = 0 (see the module docstring).
-    return ops.init()
-
-  def preferences(state, hparams: HParams, obs):
-    del hparams
-    return ops.prefs(state, obs[None])[0]
-
-  def fit(state, buffer: Buffer, batch: Transitions, hparams: HParams):
-    data = buffer.data
-    w = valid_weights(buffer, data.reward.dtype)
-    reg = hparams.sigma**2 * jnp.sum(w)
-    if config.solver == "dual" and buffer.capacity > config.capacity:
-      raise ValueError(f"capacity={config.capacity} is out of range: allowed >= the buffer capacity {buffer.capacity}")
-    chunk = chunk_rows(buffer, batch.action.shape[0])
-    psi_tm1 = ops.prefs(state, data.obs, chunk)  # [C, A] Ψ_k at the reused samples
-    psi_t = ops.prefs(state, data.next_obs, chunk)
-    quantity = rule_targets(rule, psi_tm1, data.action, data.reward, psi_t, hparams)
-    if rule == "sadpp":
-      new_weights = ops.ridge(state, buffer, chunk, quantity * w, reg)
-    elif rule == "lspe":
-      # θ ← θ + β·A⁻¹B with A = ΦᵀΦ + λI and B = Φᵀ(y − Φθ) − λθ (the negative gradient of
-      # the ridge loss at θ): θ + β(θ* − θ), θ* the ridge fit to y = r + γ max_a Q_k(s', a).
-      # The same update as the kernel KLSPE (learners.kernel, "iterative").
-      q_sa = jnp.take_along_axis(psi_tm1, data.action[:, None], axis=1)[:, 0]
-      theta_star = ops.ridge(state, buffer, chunk, (quantity + q_sa) * w, reg)
-      old = ops.weights(state)
-      new_weights = old + hparams.beta * (theta_star - old)
-    else:
-      new_weights = ops.lstd(state, buffer, chunk, quantity, hparams.gamma, reg)
-
-    finite = jnp.all(jnp.isfinite(new_weights))
-    candidate = ops.with_weights(state, buffer, jnp.where(finite, new_weights, 0.0))
-    new_state = jax.tree.map(lambda new, old: jnp.where(finite, new, old), candidate, state)
-
-    # Metrics.
-    psi_new = ops.prefs(new_state, data.obs, chunk)
-    fitted = jnp.take_along_axis(psi_new, data.action[:, None], axis=1)[:, 0]
-    if rule == "sadpp":
-      target = quantity
-    elif rule == "lspe":
-      target = data.reward + hparams.gamma * jnp.max(psi_t, axis=1)
-    else:
-      q_next = jnp.take_along_axis(ops.prefs(new_state, data.next_obs, chunk), quantity[:, None], axis=1)[:, 0]
-      target = data.reward + hparams.gamma * q_next
-    psi_new_batch = ops.prefs(new_state, batch.obs)
-    psi_old_next = ops.prefs(state, batch.next_obs)
-    metrics = {
-      "bellman_error": mean_bellman_error(rule, psi_new_batch, batch.reward, psi_old_next, hparams),
-      "fit_residual": rms(jnp.where(w > 0, fitted - target, 0.0), w),
-      "nan": ~finite,
-    }
-    return new_state, metrics
-
-  return Learner(name=rule, init=init, preferences=preferences, fit=fit, config=config)
+  ls = linear_spec(rule, spec, config)
+  return Learner(name=rule, init=functools.partial(init, ls), preferences=functools.partial(preferences, ls),
+                 fit=functools.partial(fit, ls), config=config)
 
 
 def sadpp(spec: EnvSpec, config: LinearConfig | None = None, **overrides) -> Learner:
