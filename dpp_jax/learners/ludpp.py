@@ -3,15 +3,20 @@
 Ψ(s, a) = φ(s, a)ᵀθ on a product grid of Gaussian RBFs (`dpp_jax.features`, eq. 4.4), as
 in SADPP, but each iteration refits only the weights of the *active* RBFs:
 
-  1. NNS (eq. 4.5, Alg. 5 line 4): the P_NNS grid centres nearest to each new sample
-     x* = [s*, a*] of the iteration (`features.nearest_centers`, found from the grid's
-     axes, never from all M centres) make the active set i_active;
-  2. targets over all reused samples (lines 5–11): OΨ_k for LUDPP (eq. 3.17), the greedy
-     next actions π_k for LULSPI; see ``targets`` below for which Ψ_k;
-  3. θ_{k+1}(i_active) = A⁻¹B (lines 12–14) with φ' the active features: the ridge of
-     Alg. 4 (A = Σ φ'φ'ᵀ + σ²N I, B = Σ y φ') for LUDPP, LSTD-Q
-     (A = Σ φ'(φ' − γφ'_π)ᵀ + σ²N I, B = Σ r̃ φ') for LULSPI (§4.2: "we combine NNS with
-     LSPI"). Every other weight keeps its value.
+  1. NNS (eq. 4.5, Alg. 5 line 4; `select_active`): the P_NNS grid centres nearest to
+     each new sample x* = [s*, a*] of the iteration (`features.nearest_centers`, found
+     from the grid's axes, never from all M centres) make the active set i_active;
+  2. targets over all reused samples (lines 5–11; `targets`, `residual_targets`): OΨ_k
+     for LUDPP (eq. 3.17), the greedy next actions π_k for LULSPI; see ``targets`` below
+     for which Ψ_k;
+  3. θ_{k+1}(i_active) = A⁻¹B (lines 12–14; `primal_solve` or `dual_solve`, then `update`)
+     with φ' the active features: the ridge of Alg. 4 (A = Σ φ'φ'ᵀ + σ²N I, B = Σ y φ')
+     for LUDPP, LSTD-Q (A = Σ φ'(φ' − γφ'_π)ᵀ + σ²N I, B = Σ r̃ φ') for LULSPI (§4.2: "we
+     combine NNS with LSPI"). Every other weight keeps its value.
+
+`local_learner` binds these module-level functions (`init`, `preferences`, `fit` and its
+stages above, `fit_residual`, `bellman_error`) to a static `LocalSpec` with
+`functools.partial`, as `dpp_jax.learners.kernel` does.
 
 Conventions:
   - The active set has a static capacity (``LUDPPConfig.capacity``): slots [0, size) hold
@@ -63,6 +68,7 @@ Conventions:
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Literal, NamedTuple
 
 import jax
@@ -77,9 +83,11 @@ from dpp_jax.learners.base import Learner
 from dpp_jax.learners.linear import (
   Rule,
   accumulate_system,
+  at_action,
   chunk_rows,
   map_rows,
   mean_bellman_error,
+  regularizer,
   rms,
   rule_targets,
   valid_weights,
@@ -258,8 +266,241 @@ def active_weights_from_dual(grid: RBFGrid, active: ActiveSet, block: int, rows,
   return theta.reshape(-1)[:capacity]
 
 
+# Static spec ------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class LocalSpec:
+  """Everything static the functions below need: the rule and the configuration.
+
+  Attributes:
+    rule: ``"sadpp"`` (LUDPP) or ``"lspi"`` (LULSPI).
+    config: the `LUDPPConfig`.
+  """
+
+  rule: Rule
+  config: LUDPPConfig
+
+  @property
+  def grid(self) -> RBFGrid:
+    return self.config.grid
+
+  @property
+  def name(self) -> str:
+    return "ludpp" if self.rule == "sadpp" else "lulspi"
+
+  @property
+  def cumulative(self) -> bool:
+    return self.config.active_set == "cumulative"
+
+  @property
+  def residual(self) -> bool:
+    """The block-coordinate targets (``targets="residual"``; identical to "active" when cumulative)."""
+    return self.config.targets == "residual" and not self.cumulative
+
+
+def local_spec(rule: Rule, spec: EnvSpec, config: LUDPPConfig) -> LocalSpec:
+  """The `LocalSpec` of a rule, an environment spec and a configuration (checks the rule
+  and that the grid was built for `spec`)."""
+  if rule not in ("sadpp", "lspi"):
+    raise ValueError(f"rule must be 'sadpp' (LUDPP) or 'lspi' (LULSPI), got {rule!r}")
+  config.grid.check_spec(spec)
+  return LocalSpec(rule=rule, config=config)
+
+
+# Ψ from the active set or from every weight -----------------------------------------------
+
+
+def active_preferences(ls: LocalSpec, theta_active, active: ActiveSet, obs, batch_size=None):
+  """[N, A] Ψ'(s_n, ·) = θ'ᵀφ'(s_n, ·) = Σ_{c active} θ_c φ_c(s_n, ·) (Alg. 5 lines 7–8):
+  [B, cap] state factors times the [cap, A] action factors, in row blocks of ``batch_size``
+  (memory O(B·cap))."""
+  phi_a = features.action_features_at(ls.grid, active.index, theta_active.dtype)  # [A, cap]
+  weighted = phi_a * jnp.where(active.mask, theta_active, 0.0)[None, :]
+
+  def one(o):
+    return jnp.matmul(weighted, features.state_features_at(ls.grid, o, active.index), precision=HIGHEST)
+
+  return map_rows(one, obs, batch_size)
+
+
+def all_preferences(ls: LocalSpec, state: LUDPPState, obs, batch_size=None):
+  """[N, A] Ψ(s_n, ·) = θᵀφ(s_n, ·) with every weight (eq. 4.4): axis contractions of the
+  whole θ, or the active-set gather when cumulative (every non-zero weight is active)."""
+  if ls.cumulative:
+    return active_preferences(ls, state.theta[state.active.index], state.active, obs, batch_size)
+  return map_rows(lambda o: features.contract(ls.grid, state.theta, o), obs, batch_size)
+
+
+# The stages of one fit ----------------------------------------------------------------------
+
+
+def select_active(ls: LocalSpec, state: LUDPPState, batch: Transitions) -> tuple[ActiveSet, jax.Array]:
+  """Step 1, NNS (eq. 4.5, Alg. 5 line 4): i_active from the P_NNS grid centres nearest to
+  each new sample, added to an empty set ("iteration") or to the last one ("cumulative");
+  the ``full`` flag is sticky either way.
+
+  Returns:
+    (the active set, int32 [] number of slots added).
+  """
+  nearest = jax.vmap(lambda o, a: features.nearest_centers(ls.grid, o, a, ls.config.num_nearest,
+                                                           metric=ls.config.metric)[0])
+  candidates = nearest(batch.obs, batch.action).reshape(-1)
+  start = state.active if ls.cumulative else active_set_init(ls.config.capacity)._replace(full=state.active.full)
+  return active_set_insert(start, candidates)
+
+
+def targets(ls: LocalSpec, state: LUDPPState, active: ActiveSet, data: Transitions, chunk: int, hp: HParams):
+  """Step 2 (Alg. 5 lines 5–11): per reused sample, the quantity of `linear.rule_targets`
+  (LUDPP: the regression target y_n, eq. 3.17; LULSPI: π_k(s'_n)) and the reward r̃_n of
+  the LSTD-Q right-hand side. ``targets="active"`` (line 7 literally): from Ψ'_k = θ'_kᵀφ'
+  alone, r̃ = r; ``"residual"``: `residual_targets`.
+
+  Returns:
+    (quantity [N], r̃ [N]).
+  """
+  theta_k = jnp.where(active.mask, state.theta[active.index], 0.0)  # θ'_k of eq. 4.5
+  psi_tm1 = active_preferences(ls, theta_k, active, data.obs, chunk)  # Ψ'_k: the active part
+  psi_t = active_preferences(ls, theta_k, active, data.next_obs, chunk)
+  if ls.residual:
+    return residual_targets(ls, state, psi_tm1, psi_t, data, chunk, hp)
+  return rule_targets(ls.rule, psi_tm1, data.action, data.reward, psi_t, hp), data.reward
+
+
+def residual_targets(ls: LocalSpec, state: LUDPPState, psi_tm1, psi_t, data: Transitions, chunk: int, hp: HParams):
+  """The block-coordinate targets (module docstring, ``targets="residual"``): with
+  Ψ_k = Ψ'_k + Ψ''_k and the inactive part Ψ''_k fixed, the active block is fitted to what
+  Ψ''_k leaves of the target of the whole Ψ_k:
+    LUDPP:  y = OΨ_k(s, a) − Ψ''_k(s, a)  (eq. 3.17 with every weight), r̃ = r;
+    LULSPI: π_k greedy for Ψ_k, r̃ = r − Q''_k(s, a) + γQ''_k(s', π_k(s')).
+
+  Args:
+    psi_tm1, psi_t: [N, A] Ψ'_k at s_n and s'_n.
+
+  Returns:
+    (quantity [N], r̃ [N]) as `targets`.
+  """
+  full_tm1, full_t = all_preferences(ls, state, data.obs, chunk), all_preferences(ls, state, data.next_obs, chunk)
+  other_tm1 = at_action(full_tm1 - psi_tm1, data.action)
+  quantity = rule_targets(ls.rule, full_tm1, data.action, data.reward, full_t, hp)
+  if ls.rule == "sadpp":
+    return quantity - other_tm1, data.reward
+  other_t = at_action(full_t - psi_t, quantity)
+  return quantity, data.reward - other_tm1 + hp.gamma * other_t
+
+
+def primal_solve(ls: LocalSpec, active: ActiveSet, buffer: Buffer, chunk: int, quantity, reward, w, reg,
+                 hp: HParams):
+  """Step 3, primal (Alg. 5 lines 12–14): A [cap, cap] and B accumulated over the buffer
+  (`linear.accumulate_system`) with φ' the active features, and θ'_{k+1} = A⁻¹B by
+  `solvers.masked_solve` (unused slots pinned to 0):
+    LUDPP:  A = Σ φ'φ'ᵀ + σ²N I, B = Σ y φ' (the ridge of eq. 3.23, Cholesky);
+    LULSPI: A = Σ φ'(φ' − γφ'_π)ᵀ + σ²N I, B = Σ r̃ φ' (LSTD-Q, LU).
+  """
+  phi_fn = jax.vmap(lambda o, a: features.features_at(ls.grid, o, a, active.index))
+  used = active.mask.astype(w.dtype)
+  capacity = ls.config.capacity
+  if ls.rule == "sadpp":
+    a, b = accumulate_system(phi_fn, capacity, buffer, chunk, quantity * w)
+    return masked_solve(a, b, used, reg, symmetric=True).x
+  a, b = accumulate_system(phi_fn, capacity, buffer, chunk, reward, quantity, hp.gamma)
+  return masked_solve(a, b, used, reg, symmetric=False).x
+
+
+def dual_solve(ls: LocalSpec, active: ActiveSet, data: Transitions, w, quantity, reward, reg, hp: HParams):
+  """Step 3, dual (module docstring): the same θ'_{k+1} from the N × N system over the
+  buffer rows, K = Φ'Φ'ᵀ accumulated over column blocks (`active_sample_gram`):
+    LUDPP:  θ' = Φ'ᵀW (WKW + λI)⁻¹Wy (eq. 5.2, Woodbury);
+    LULSPI: θ' = Φ'ᵀW ((K − γK'_π)W + λI)⁻¹r̃ (push-through), K'_π = Φ'_πΦ'ᵀ.
+  """
+  block, rows = ls.config.block, (data.obs, data.action)
+  gram = active_sample_gram(ls.grid, active, block, rows)
+  if ls.rule == "sadpp":
+    coef = masked_solve(gram, quantity, w, reg, symmetric=True).x
+  else:
+    gram_next = active_sample_gram(ls.grid, active, block, (data.next_obs, quantity), rows)
+    coef = masked_solve(gram - hp.gamma * gram_next, reward, w, reg, symmetric=False).x
+  return active_weights_from_dual(ls.grid, active, block, rows, coef * w)
+
+
+def update(ls: LocalSpec, state: LUDPPState, active: ActiveSet, theta_active):
+  """Step 3's write-back (Alg. 5 line 14): θ_{k+1}(i_active) = θ'_{k+1}, every other weight
+  kept bit for bit; the NaN guard keeps θ_k whole when θ' is not finite.
+
+  Returns:
+    (the new state, bool [] finite).
+  """
+  finite = jnp.all(jnp.isfinite(theta_active))
+  slots = jnp.where(active.mask & finite, active.index, ls.grid.size)  # out of range: dropped
+  theta = state.theta.at[slots].set(theta_active, mode="drop")
+  return LUDPPState(theta=theta, active=active), finite
+
+
+def fit_residual(ls: LocalSpec, active: ActiveSet, theta_active, data: Transitions, chunk: int, quantity, reward, w,
+                 hp: HParams):
+  """RMS over the reused samples of Ψ'_{k+1}(s_n, a_n) − t_n, t_n the target the active block
+  was fitted to: y (LUDPP), r̃ + γQ'_{k+1}(s', π_k(s')) (LULSPI, the LSTD-Q fixed point)."""
+  fitted = at_action(active_preferences(ls, theta_active, active, data.obs, chunk), data.action)
+  if ls.rule == "sadpp":
+    target = quantity
+  else:
+    q_next = at_action(active_preferences(ls, theta_active, active, data.next_obs, chunk), quantity)
+    target = reward + hp.gamma * q_next
+  return rms(jnp.where(w > 0, fitted - target, 0.0), w)
+
+
+def bellman_error(ls: LocalSpec, new_state: LUDPPState, state: LUDPPState, batch: Transitions, hp: HParams):
+  """Eq. 5.10 over the iteration's new samples with the full Ψ: mean |V_{k+1}(s) − (r + γV_k(s'))|."""
+  return mean_bellman_error(ls.rule, all_preferences(ls, new_state, batch.obs), batch.reward,
+                            all_preferences(ls, state, batch.next_obs), hp)
+
+
+# The learner's functions -------------------------------------------------------------------
+
+
+def init(ls: LocalSpec, key, hparams: HParams) -> LUDPPState:
+  """θ_0 = 0, no active RBF (Alg. 5 line 1)."""
+  del key, hparams
+  theta = jnp.zeros((ls.grid.size,), jnp.result_type(float))
+  return LUDPPState(theta=theta, active=active_set_init(ls.config.capacity))
+
+
+def preferences(ls: LocalSpec, state: LUDPPState, hparams: HParams, obs):
+  """[A] Ψ(s, ·) (LUDPP) or Q(s, ·) (LULSPI) of one observation, with every weight."""
+  del hparams
+  return all_preferences(ls, state, obs[None])[0]
+
+
+def fit(ls: LocalSpec, state: LUDPPState, buffer: Buffer, batch: Transitions, hparams: HParams):
+  """One iteration of Alg. 5: NNS (`select_active`), targets (`targets`), the active solve
+  (`primal_solve` or `dual_solve`), the write-back (`update`), the metrics."""
+  data = buffer.data
+  w = valid_weights(buffer, data.reward.dtype)
+  reg = regularizer(w, hparams)
+  active, num_added = select_active(ls, state, batch)
+  chunk = chunk_rows(buffer, batch.action.shape[0])
+  quantity, reward = targets(ls, state, active, data, chunk, hparams)
+  if ls.config.solver == "dual":
+    theta_active = dual_solve(ls, active, data, w, quantity, reward, reg, hparams)
+  else:
+    theta_active = primal_solve(ls, active, buffer, chunk, quantity, reward, w, reg, hparams)
+  new_state, finite = update(ls, state, active, theta_active)
+  residual = fit_residual(ls, active, theta_active, data, chunk, quantity, reward, w, hparams)
+  metrics = {
+    "active_count": active.size,
+    "active_fraction": active.size.astype(w.dtype) / ls.grid.size,
+    "active_added": num_added,
+    "active_full": active.full,
+    "bellman_error": bellman_error(ls, new_state, state, batch, hparams),
+    "fit_residual": residual,
+    "nan": ~finite,
+  }
+  return new_state, metrics
+
+
 def local_learner(rule: Rule, spec: EnvSpec, config: LUDPPConfig | None = None, **overrides) -> Learner:
-  """Builds LUDPP (``rule="sadpp"``) or LULSPI (``rule="lspi"``); see the module docstring.
+  """Builds LUDPP (``rule="sadpp"``) or LULSPI (``rule="lspi"``): binds the functions above
+  to a static `LocalSpec`; see the module docstring.
 
   Fit metrics (same keys every iteration): ``active_count`` (size of i_active),
   ``active_fraction`` (of all M grid RBFs), ``active_added`` (new slots this iteration),
@@ -273,120 +514,9 @@ def local_learner(rule: Rule, spec: EnvSpec, config: LUDPPConfig | None = None, 
     config = LUDPPConfig(**overrides)
   elif overrides:
     config = dataclasses.replace(config, **overrides)
-  grid = config.grid
-  grid.check_spec(spec)
-  capacity, m = config.capacity, grid.size
-  cumulative = config.active_set == "cumulative"
-  residual = config.targets == "residual" and not cumulative  # identical when cumulative
-
-  def active_prefs(theta_active, active: ActiveSet, obs, batch_size=None):
-    """[N, A] Ψ'(s_n, ·) = Σ_{c active} θ_c φ_c(s_n, ·): [B, cap] state factors times the
-    [cap, A] action factors, in row blocks of ``batch_size`` (memory O(B·cap))."""
-    phi_a = features.action_features_at(grid, active.index, theta_active.dtype)  # [A, cap]
-    weighted = phi_a * jnp.where(active.mask, theta_active, 0.0)[None, :]
-
-    def one(o):
-      return jnp.matmul(weighted, features.state_features_at(grid, o, active.index), precision=HIGHEST)
-
-    return map_rows(one, obs, batch_size)
-
-  def all_prefs(state: LUDPPState, obs, batch_size=None):
-    """[N, A] Ψ(s_n, ·) with every weight."""
-    if cumulative:
-      return active_prefs(state.theta[state.active.index], state.active, obs, batch_size)
-    return map_rows(lambda o: features.contract(grid, state.theta, o), obs, batch_size)
-
-  def dual_solve(active: ActiveSet, data: Transitions, w, quantity, reward, reg, hparams: HParams):
-    """The active block's weights by the N × N dual system (module docstring, "dual")."""
-    rows = (data.obs, data.action)
-    gram = active_sample_gram(grid, active, config.block, rows)
-    if rule == "sadpp":
-      coef = masked_solve(gram, quantity, w, reg, symmetric=True).x
-    else:
-      gram_next = active_sample_gram(grid, active, config.block, (data.next_obs, quantity), rows)
-      coef = masked_solve(gram - hparams.gamma * gram_next, reward, w, reg, symmetric=False).x
-    return active_weights_from_dual(grid, active, config.block, rows, coef * w)
-
-  def init(key, hparams: HParams) -> LUDPPState:
-    del key, hparams  # θ_0 = 0, no active RBF (Alg. 5 line 1).
-    return LUDPPState(theta=jnp.zeros((m,), jnp.result_type(float)), active=active_set_init(capacity))
-
-  def preferences(state: LUDPPState, hparams: HParams, obs):
-    del hparams
-    return all_prefs(state, obs[None])[0]
-
-  def fit(state: LUDPPState, buffer: Buffer, batch: Transitions, hparams: HParams):
-    data = buffer.data
-    w = valid_weights(buffer, data.reward.dtype)
-    reg = hparams.sigma**2 * jnp.sum(w)
-
-    # 1. NNS of the new samples (eq. 4.5).
-    nearest = jax.vmap(lambda o, a: features.nearest_centers(grid, o, a, config.num_nearest, metric=config.metric)[0])
-    candidates = nearest(batch.obs, batch.action).reshape(-1)
-    start = state.active if cumulative else active_set_init(capacity)._replace(full=state.active.full)
-    active, num_added = active_set_insert(start, candidates)
-
-    # 2. Targets over all reused samples (Alg. 5 lines 5–11).
-    chunk = chunk_rows(buffer, batch.action.shape[0])
-    theta_k = jnp.where(active.mask, state.theta[active.index], 0.0)
-    psi_tm1 = active_prefs(theta_k, active, data.obs, chunk)  # Ψ'_k: the active part
-    psi_t = active_prefs(theta_k, active, data.next_obs, chunk)
-    if residual:
-      # Block-coordinate form: Ψ_k = Ψ'_k + Ψ''_k; fit the active block to what the
-      # fixed inactive part Ψ''_k leaves of the target of the whole Ψ_k.
-      full_tm1, full_t = all_prefs(state, data.obs, chunk), all_prefs(state, data.next_obs, chunk)
-      other_tm1 = jnp.take_along_axis(full_tm1 - psi_tm1, data.action[:, None], axis=1)[:, 0]
-      quantity = rule_targets(rule, full_tm1, data.action, data.reward, full_t, hparams)
-      if rule == "sadpp":
-        quantity = quantity - other_tm1
-        reward = data.reward
-      else:
-        other_t = jnp.take_along_axis(full_t - psi_t, quantity[:, None], axis=1)[:, 0]
-        reward = data.reward - other_tm1 + hparams.gamma * other_t
-    else:
-      quantity = rule_targets(rule, psi_tm1, data.action, data.reward, psi_t, hparams)
-      reward = data.reward
-
-    # 3. θ_{k+1}(i_active) = A⁻¹B (lines 12–14).
-    if config.solver == "dual":
-      theta_active = dual_solve(active, data, w, quantity, reward, reg, hparams)
-    else:
-      phi_fn = jax.vmap(lambda o, a: features.features_at(grid, o, a, active.index))
-      used = active.mask.astype(w.dtype)
-      if rule == "sadpp":
-        a, b = accumulate_system(phi_fn, capacity, buffer, chunk, quantity * w)
-        theta_active = masked_solve(a, b, used, reg, symmetric=True).x
-      else:
-        a, b = accumulate_system(phi_fn, capacity, buffer, chunk, reward, quantity, hparams.gamma)
-        theta_active = masked_solve(a, b, used, reg, symmetric=False).x
-    finite = jnp.all(jnp.isfinite(theta_active))
-    slots = jnp.where(active.mask & finite, active.index, m)  # out of range: dropped
-    theta = state.theta.at[slots].set(theta_active, mode="drop")
-    new_state = LUDPPState(theta=theta, active=active)
-
-    # Metrics.
-    psi_new = active_prefs(theta_active, active, data.obs, chunk)
-    fitted = jnp.take_along_axis(psi_new, data.action[:, None], axis=1)[:, 0]
-    if rule == "sadpp":
-      target = quantity
-    else:
-      psi_new_next = active_prefs(theta_active, active, data.next_obs, chunk)
-      q_next = jnp.take_along_axis(psi_new_next, quantity[:, None], axis=1)[:, 0]
-      target = reward + hparams.gamma * q_next
-    metrics = {
-      "active_count": active.size,
-      "active_fraction": active.size.astype(w.dtype) / m,
-      "active_added": num_added,
-      "active_full": active.full,
-      "bellman_error": mean_bellman_error(rule, all_prefs(new_state, batch.obs), batch.reward,
-                                          all_prefs(state, batch.next_obs), hparams),
-      "fit_residual": rms(jnp.where(w > 0, fitted - target, 0.0), w),
-      "nan": ~finite,
-    }
-    return new_state, metrics
-
-  name = "ludpp" if rule == "sadpp" else "lulspi"
-  return Learner(name=name, init=init, preferences=preferences, fit=fit, config=config)
+  ls = local_spec(rule, spec, config)
+  return Learner(name=ls.name, init=functools.partial(init, ls), preferences=functools.partial(preferences, ls),
+                 fit=functools.partial(fit, ls), config=config)
 
 
 def ludpp(spec: EnvSpec, config: LUDPPConfig | None = None, **overrides) -> Learner:
