@@ -1,6 +1,7 @@
 """SADPP, LSPI and LSPE on an RBF grid: float64 NumPy references of one fit, the dual
 (Woodbury / push-through) form against the primal one, exactness of the dual on the thesis's
-531441-RBF grid, vmapping, learning LineWorld, and Algorithm 3 (`train_sampled`)."""
+531441-RBF grid, vmapping, learning LineWorld, Algorithm 3 (`train_sampled`), and each stage
+of `fit` (`solve`, `update`, the dual weights, `guard`, the metrics) against NumPy."""
 
 import itertools
 
@@ -12,6 +13,7 @@ import pytest
 from dpp_jax.buffer import Transitions, buffer_add, buffer_init
 from dpp_jax.env import EnvSpec
 from dpp_jax.features import rbf_grid
+import dpp_jax.learners.linear as lin
 from dpp_jax.hparams import HParams
 from dpp_jax.learners.linear import LinearConfig, linear_learner, lspe, sadpp
 from dpp_jax.train import TrainConfig, make_train
@@ -223,3 +225,153 @@ def test_config_validation():
   with pytest.raises(ValueError, match="reuse=True"):
     make_sampled_train(env, lspe(spec, grid=grid, solver="dual", capacity=200), SampledConfig(),
                        lambda p, k: LineState(x=0.0))
+
+
+# The stages of one fit, each against a float64 NumPy reference of its equation -------------
+
+
+def _stage_setup(rule, solver="primal"):
+  """A buffer of 24 samples in 28 rows (4 invalid), chunks of 4 rows, and a random θ_k."""
+  spec = LineWorld().spec
+  grid = _line_grid(spec)
+  config = LinearConfig(grid=grid, solver=solver, capacity=32 if solver == "dual" else None)
+  ls = lin.linear_spec(rule, spec, config)
+  rng = np.random.default_rng(11)
+  buffer = buffer_init(28, 1)
+  for b in _random_batches(rng, 3, 8):
+    buffer = buffer_add(buffer, b)
+  np_data = [np.asarray(x)[:24] for x in buffer.data]  # obs, action, reward, next_obs
+  return ls, grid, buffer, rng, np_data
+
+
+def _np_psi(grid, theta, obs, num_actions=3):
+  """[N, A] φ(s_n, a)ᵀθ by dense NumPy features."""
+  return np.stack([_np_phi(grid, obs, np.full(len(obs), a)) @ theta for a in range(num_actions)], 1)
+
+
+def _np_log_sum_exp(psi, eta):
+  """L_ηΨ (eq. 3.11)."""
+  top = psi.max(axis=1)
+  return top + np.log(np.exp(eta * (psi - top[:, None])).sum(axis=1)) / eta
+
+
+def test_regularizer_is_sigma_squared_times_the_valid_rows(x64):
+  w = jnp.asarray([1.0, 1.0, 0.0, 1.0, 0.0])
+  np.testing.assert_allclose(float(lin.regularizer(w, HP.as_arrays())), 0.1**2 * 3, rtol=1e-15)
+
+
+@pytest.mark.parametrize("rule", RULES)
+def test_solve_and_update_stages_equal_numpy(x64, rule):
+  """`solve`: θ* = A⁻¹B (eq. 3.23 ridge of OΨ_k; ridge of r + γ max Q_k for LSPE; LSTD-Q for
+  LSPI); `update`: θ* one-shot, θ_k + β(θ* − θ_k) for LSPE (§5.2.1)."""
+  ls, grid, buffer, rng, (obs, act, rew, nxt) = _stage_setup(rule)
+  theta = 0.5 * rng.normal(size=grid.size)
+  state = lin.PrimalState(jnp.asarray(theta))
+  hp = HP.as_arrays()
+  data = buffer.data
+  w = lin.valid_weights(buffer, data.reward.dtype)
+  chunk = lin.chunk_rows(buffer, 8)
+  psi_tm1, psi_t = lin.all_preferences(ls, state, data.obs, chunk), lin.all_preferences(ls, state, data.next_obs, chunk)
+  quantity = lin.rule_targets(rule, psi_tm1, data.action, data.reward, psi_t, hp)
+  solution = lin.solve(ls, state, buffer, chunk, psi_tm1, quantity, w, lin.regularizer(w, hp), hp)
+  new = lin.update(ls, state, solution, hp)
+
+  n = len(act)
+  p_s, p_n = _np_psi(grid, theta, obs), _np_psi(grid, theta, nxt)
+  np.testing.assert_allclose(np.asarray(psi_tm1)[:n], p_s, rtol=1e-10, atol=1e-12)
+  phi = _np_phi(grid, obs, act)
+  lam = 0.1**2 * n * np.eye(grid.size)
+  if rule == "sadpp":
+    y = p_s[np.arange(n), act] + rew + 0.9 * _np_softmax_mean(p_n, 0.7) - _np_softmax_mean(p_s, 0.7)
+    star = np.linalg.solve(phi.T @ phi + lam, phi.T @ y)
+    ref_new = star
+  elif rule == "lspe":
+    star = np.linalg.solve(phi.T @ phi + lam, phi.T @ (rew + 0.9 * p_n.max(1)))
+    ref_new = theta + 0.6 * (star - theta)
+  else:
+    np.testing.assert_array_equal(np.asarray(quantity)[:n], p_n.argmax(1))
+    phi_next = _np_phi(grid, nxt, p_n.argmax(1))
+    star = np.linalg.solve(phi.T @ (phi - 0.9 * phi_next) + lam, phi.T @ rew)
+    ref_new = star
+  np.testing.assert_allclose(np.asarray(solution), star, rtol=1e-9, atol=1e-10)
+  np.testing.assert_allclose(np.asarray(new), ref_new, rtol=1e-9, atol=1e-10)
+  assert np.abs(new - theta).max() > 0.1  # the update moved θ
+
+
+@pytest.mark.parametrize("rule", ["sadpp", "lspi"])
+def test_dual_weights_are_the_woodbury_and_push_through_solutions(x64, rule):
+  """`ridge_weights` (dual): α = (K + λI)⁻¹y on the valid rows (eq. 5.2); `lstd_weights`
+  (dual): α = (K − γK'_π + λI)⁻¹r; 0 on invalid and padded rows; `with_weights` and
+  `all_preferences` then give Ψ(x) = Σ_n α_n φ(x)ᵀφ(x_n)."""
+  ls, grid, buffer, rng, (obs, act, rew, nxt) = _stage_setup(rule, solver="dual")
+  n, hp = len(act), HP.as_arrays()
+  w = lin.valid_weights(buffer, buffer.data.reward.dtype)
+  reg, chunk = lin.regularizer(w, hp), lin.chunk_rows(buffer, 8)
+  phi = _np_phi(grid, obs, act)
+  lam = 0.1**2 * n * np.eye(n)
+  if rule == "sadpp":
+    y = rng.normal(size=28) * np.asarray(w)
+    alpha = lin.ridge_weights(ls, buffer, chunk, jnp.asarray(y), reg)
+    ref = np.linalg.solve(phi @ phi.T + lam, y[:n])
+  else:
+    pi = rng.integers(0, 3, size=28)
+    alpha = lin.lstd_weights(ls, buffer, chunk, jnp.asarray(pi, jnp.int32), 0.9, reg)
+    ref = np.linalg.solve(phi @ phi.T - 0.9 * _np_phi(grid, nxt, pi[:n]) @ phi.T + lam, rew)
+  assert alpha.shape == (32,)
+  np.testing.assert_allclose(np.asarray(alpha)[:n], ref, rtol=1e-9, atol=1e-10)
+  np.testing.assert_array_equal(np.asarray(alpha)[n:], 0.0)
+  state = lin.with_weights(ls, lin.init_state(ls), buffer, alpha)
+  query = np.linspace(-1, 1, 5)[:, None]
+  got = lin.all_preferences(ls, state, jnp.asarray(query))
+  np.testing.assert_allclose(np.asarray(got), _np_psi(grid, phi.T @ ref, query), rtol=1e-9, atol=1e-10)
+
+
+@pytest.mark.parametrize("solver", ["primal", "dual"])
+def test_guard_keeps_the_previous_state_when_weights_are_not_finite(x64, solver):
+  ls, grid, buffer, rng, _ = _stage_setup("sadpp", solver=solver)
+  size = grid.size if solver == "primal" else 32
+  state = lin.with_weights(ls, lin.init_state(ls), buffer, jnp.asarray(rng.normal(size=size)))
+  bad = jnp.asarray(rng.normal(size=size)).at[3].set(jnp.nan)
+  kept, finite = lin.guard(ls, state, buffer, bad)
+  assert not bool(finite)
+  for a, b in zip(jax.tree.leaves(kept), jax.tree.leaves(state)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  good = jnp.asarray(rng.normal(size=size))
+  new, finite = lin.guard(ls, state, buffer, good)
+  assert bool(finite)
+  expected = np.asarray(good)
+  if solver == "dual":  # α is stored on the valid rows only
+    expected = expected * np.concatenate([np.asarray(lin.valid_weights(buffer, good.dtype)), np.zeros(4)])
+  np.testing.assert_array_equal(np.asarray(lin.weights(ls, new)), expected)
+
+
+@pytest.mark.parametrize("rule", RULES)
+def test_fit_residual_and_bellman_error_equal_numpy(x64, rule):
+  """`fit_residual`: RMS of Ψ_{k+1}(s, a) − t over the valid rows (t = OΨ_k, r + γ max Q_k(s'),
+  r + γQ_{k+1}(s', π_k(s'))); `bellman_error`: eq. 5.10 over the batch (V = L_ηΨ for SADPP)."""
+  ls, grid, buffer, rng, (obs, act, rew, nxt) = _stage_setup(rule)
+  theta_k, theta_new = 0.5 * rng.normal(size=grid.size), 0.5 * rng.normal(size=grid.size)
+  state, new_state = lin.PrimalState(jnp.asarray(theta_k)), lin.PrimalState(jnp.asarray(theta_new))
+  hp = HP.as_arrays()
+  data = buffer.data
+  w = lin.valid_weights(buffer, data.reward.dtype)
+  chunk = lin.chunk_rows(buffer, 8)
+  psi_tm1, psi_t = lin.all_preferences(ls, state, data.obs, chunk), lin.all_preferences(ls, state, data.next_obs, chunk)
+  quantity = lin.rule_targets(rule, psi_tm1, data.action, data.reward, psi_t, hp)
+  got = float(lin.fit_residual(ls, new_state, buffer, chunk, psi_t, quantity, w, hp))
+
+  n = len(act)
+  p_s, p_n = _np_psi(grid, theta_k, obs), _np_psi(grid, theta_k, nxt)
+  fitted = _np_psi(grid, theta_new, obs)[np.arange(n), act]
+  if rule == "sadpp":
+    target = p_s[np.arange(n), act] + rew + 0.9 * _np_softmax_mean(p_n, 0.7) - _np_softmax_mean(p_s, 0.7)
+  elif rule == "lspe":
+    target = rew + 0.9 * p_n.max(1)
+  else:
+    target = rew + 0.9 * _np_psi(grid, theta_new, nxt)[np.arange(n), p_n.argmax(1)]
+  np.testing.assert_allclose(got, np.sqrt(np.mean((fitted - target) ** 2)), rtol=1e-10)
+
+  batch = Transitions(*(x[16:24] for x in buffer.data))
+  value = (lambda p: _np_log_sum_exp(p, 0.7)) if rule == "sadpp" else (lambda p: p.max(1))  # noqa: E731
+  ref = np.mean(np.abs(value(_np_psi(grid, theta_new, obs[16:])) - (rew[16:] + 0.9 * value(p_n[16:]))))
+  np.testing.assert_allclose(float(lin.bellman_error(ls, new_state, state, batch, hp)), ref, rtol=1e-10)
