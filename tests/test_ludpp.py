@@ -1,5 +1,8 @@
 """LUDPP / LULSPI (Algorithm 5): the active set, one fit against a float64 NumPy reference
-(brute-force NNS over every centre), inactive weights never changing, vmapping, learning."""
+(brute-force NNS over every centre), inactive weights never changing, vmapping, learning, and
+each stage of `fit` (NNS, targets, the active solve, the write-back, the metrics) against NumPy."""
+
+import importlib
 
 import jax
 import jax.numpy as jnp
@@ -9,10 +12,14 @@ import pytest
 from dpp_jax.buffer import buffer_add, buffer_init
 from dpp_jax.features import rbf_grid
 from dpp_jax.hparams import HParams
-from dpp_jax.learners.ludpp import LUDPPConfig, active_set_init, active_set_insert, local_learner, ludpp, lulspi
+from dpp_jax.learners.ludpp import (LUDPPConfig, LUDPPState, active_set_init, active_set_insert, local_learner, ludpp,
+                                    lulspi)
 from dpp_jax.train import TrainConfig, make_train, make_trainer
-from test_linear import _np_phi, _np_softmax_mean, _random_batches
+from test_linear import _np_log_sum_exp, _np_phi, _np_softmax_mean, _random_batches
 from toy_env import LineWorld
+
+# The module itself: the attribute dpp_jax.learners.ludpp is the `ludpp` function (learners/__init__.py).
+lu = importlib.import_module("dpp_jax.learners.ludpp")
 
 HP = HParams(eta=0.7, gamma=0.9, sigma=0.1, beta=0.6)
 
@@ -253,3 +260,181 @@ def test_dual_active_solve_equals_primal_over_a_run(x64, make):
   np.testing.assert_allclose(theta_d, theta_p, rtol=1e-8, atol=1e-10)
   np.testing.assert_array_equal(np.asarray(state_d.buffer.data.action), np.asarray(state_p.buffer.data.action))
   np.testing.assert_allclose(np.asarray(m_d["test_reward"]), np.asarray(m_p["test_reward"]), rtol=1e-10, atol=1e-10)
+
+
+# The stages of one fit, each against a float64 NumPy reference of its equation -------------
+
+
+def _stage_setup(rule, active_set="iteration", targets="residual", solver="primal", num=2):
+  """A buffer of 24 samples in 28 rows (4 invalid), a random θ_k on every RBF, and the
+  active set of the last batch."""
+  spec = LineWorld().spec
+  grid = _grid(spec)
+  config = LUDPPConfig(grid=grid, num_nearest=num, capacity=32, active_set=active_set, targets=targets, solver=solver,
+                       block=5)
+  ls = lu.local_spec(rule, spec, config)
+  rng = np.random.default_rng(13)
+  batches = _random_batches(rng, 3, 6)
+  buffer = buffer_init(28, 1)
+  for b in batches:
+    buffer = buffer_add(buffer, b)
+  theta = rng.normal(size=grid.size)
+  active, _ = lu.select_active(ls, lu.init(ls, None, None), batches[-1])
+  state = LUDPPState(jnp.asarray(theta), active)
+  np_data = [np.asarray(x)[:18] for x in buffer.data]  # obs, action, reward, next_obs
+  return ls, grid, buffer, batches, state, np_data
+
+
+def _np_active_psi(grid, theta, idx, obs, num_actions=3):
+  """[N, A] Σ_{c ∈ idx} θ_c φ_c(s_n, a)."""
+  return np.stack([_np_phi(grid, obs, np.full(len(obs), a))[:, idx] @ theta[idx] for a in range(num_actions)], 1)
+
+
+def _used(active):
+  return np.asarray(active.index)[: int(active.size)]
+
+
+@pytest.mark.parametrize("active_set", ["iteration", "cumulative"])
+def test_select_active_is_the_brute_force_nns(x64, active_set):
+  """Eq. 4.5: the union of each new sample's P_NNS nearest centres; "cumulative" keeps the
+  last set's slots first, "iteration" starts empty; ``full`` is sticky."""
+  ls, grid, buffer, batches, _, _ = _stage_setup("sadpp", active_set=active_set, num=3)
+  near = lambda b: set().union(*_np_nearest(grid, np.asarray(b.obs), np.asarray(b.action), 3))  # noqa: E731
+  first, added = lu.select_active(ls, lu.init(ls, None, None), batches[0])
+  assert set(_used(first).tolist()) == near(batches[0]) and int(added) == int(first.size)
+  state = LUDPPState(jnp.zeros((grid.size,)), first._replace(full=jnp.asarray(True)))
+  second, added = lu.select_active(ls, state, batches[1])
+  if active_set == "cumulative":
+    np.testing.assert_array_equal(_used(second)[: int(first.size)], _used(first))
+    expected = near(batches[0]) | near(batches[1])
+    assert int(added) == len(expected) - int(first.size)
+  else:
+    expected = near(batches[1])
+    assert int(added) == len(expected)
+  assert set(_used(second).tolist()) == expected and len(_used(second)) == len(expected)
+  assert bool(second.full)
+
+
+@pytest.mark.parametrize("rule, targets", [("sadpp", "active"), ("sadpp", "residual"), ("lspi", "active"),
+                                           ("lspi", "residual")])
+def test_targets_stage_equals_numpy(x64, rule, targets):
+  """Alg. 5 lines 5–11: y = OΨ'_k (eq. 3.17 on the active part) or OΨ_k − Ψ''_k(s, a);
+  LULSPI's π_k greedy for Ψ'_k or Ψ_k and r̃ = r or r − Q''_k(s, a) + γQ''_k(s', π_k(s'))."""
+  ls, grid, buffer, _, state, (obs, act, rew, nxt) = _stage_setup(rule, targets=targets)
+  hp = HP.as_arrays()
+  quantity, reward = lu.targets(ls, state, state.active, buffer.data, 2, hp)
+  theta, idx, n = np.asarray(state.theta), _used(state.active), len(act)
+  act_s, act_n = _np_active_psi(grid, theta, idx, obs), _np_active_psi(grid, theta, idx, nxt)
+  full_s, full_n = _np_active_psi(grid, theta, np.arange(grid.size), obs), _np_active_psi(grid, theta,
+                                                                                         np.arange(grid.size), nxt)
+  p_s, p_n = (full_s, full_n) if targets == "residual" else (act_s, act_n)
+  other_s = (full_s - act_s)[np.arange(n), act] if targets == "residual" else np.zeros(n)
+  if rule == "sadpp":
+    y = p_s[np.arange(n), act] + rew + 0.9 * _np_softmax_mean(p_n, 0.7) - _np_softmax_mean(p_s, 0.7) - other_s
+    np.testing.assert_allclose(np.asarray(quantity)[:n], y, rtol=1e-10, atol=1e-12)
+    np.testing.assert_array_equal(np.asarray(reward)[:n], rew)
+  else:
+    pi = p_n.argmax(1)
+    other_n = (full_n - act_n)[np.arange(n), pi] if targets == "residual" else np.zeros(n)
+    np.testing.assert_array_equal(np.asarray(quantity)[:n], pi)
+    np.testing.assert_allclose(np.asarray(reward)[:n], rew - other_s + 0.9 * other_n, rtol=1e-10, atol=1e-12)
+  if targets == "residual":
+    assert np.abs(other_s).max() > 0.1  # the inactive part matters in this case
+
+
+@pytest.mark.parametrize("solver", ["primal", "dual"])
+@pytest.mark.parametrize("rule", ["sadpp", "lspi"])
+def test_active_solve_equals_numpy(x64, rule, solver):
+  """Alg. 5 lines 12–14 on the active features φ': θ' = (Φ'ᵀΦ' + σ²N I)⁻¹Φ'ᵀy (LUDPP) or
+  (Φ'ᵀ(Φ' − γΦ'_π) + σ²N I)⁻¹Φ'ᵀr̃ (LULSPI), by the primal and the dual system; 0 on unused slots."""
+  ls, grid, buffer, _, state, (obs, act, rew, nxt) = _stage_setup(rule, solver=solver)
+  hp, data, active = HP.as_arrays(), buffer.data, state.active
+  rng = np.random.default_rng(5)
+  w = lu.valid_weights(buffer, data.reward.dtype)
+  reg = lu.regularizer(w, hp)
+  quantity = jnp.asarray(rng.normal(size=28)) if rule == "sadpp" else jnp.asarray(rng.integers(0, 3, 28), jnp.int32)
+  reward = jnp.asarray(rng.normal(size=28))
+  if solver == "primal":
+    theta_active = lu.primal_solve(ls, active, buffer, 2, quantity, reward, w, reg, hp)
+  else:
+    theta_active = lu.dual_solve(ls, active, data, w, quantity, reward, reg, hp)
+  idx, n = _used(active), len(act)
+  phi = _np_phi(grid, obs, act)[:, idx]
+  lam = 0.1**2 * n * np.eye(len(idx))
+  if rule == "sadpp":
+    ref = np.linalg.solve(phi.T @ phi + lam, phi.T @ np.asarray(quantity)[:n])
+  else:
+    phi_next = _np_phi(grid, nxt, np.asarray(quantity)[:n])[:, idx]
+    ref = np.linalg.solve(phi.T @ (phi - 0.9 * phi_next) + lam, phi.T @ np.asarray(reward)[:n])
+  assert theta_active.shape == (32,)
+  np.testing.assert_allclose(np.asarray(theta_active)[: len(idx)], ref, rtol=1e-9, atol=1e-10)
+  np.testing.assert_array_equal(np.asarray(theta_active)[len(idx):], 0.0)
+
+
+def test_update_writes_the_active_slots_only_and_keeps_theta_on_nan(x64):
+  """Alg. 5 line 14: θ_{k+1}(i_active) = θ', every other weight bit for bit; NaN keeps θ_k."""
+  ls, grid, _, _, state, _ = _stage_setup("sadpp")
+  theta, idx = np.asarray(state.theta), _used(state.active)
+  theta_active = jnp.asarray(np.random.default_rng(6).normal(size=32))
+  new, finite = lu.update(ls, state, state.active, theta_active)
+  ref = theta.copy()
+  ref[idx] = np.asarray(theta_active)[: len(idx)]
+  assert bool(finite)
+  np.testing.assert_array_equal(np.asarray(new.theta), ref)
+  np.testing.assert_array_equal(np.asarray(new.active.index), np.asarray(state.active.index))
+  kept, finite = lu.update(ls, state, state.active, theta_active.at[0].set(jnp.inf))
+  assert not bool(finite)
+  np.testing.assert_array_equal(np.asarray(kept.theta), theta)
+
+
+@pytest.mark.parametrize("active_set", ["iteration", "cumulative"])
+def test_preferences_use_every_weight(x64, active_set):
+  """Ψ(s, ·) = θᵀφ(s, ·) over all M weights (eq. 4.4); Ψ' over the active ones only."""
+  ls, grid, _, _, state, _ = _stage_setup("sadpp", active_set=active_set)
+  theta, idx = np.asarray(state.theta), _used(state.active)
+  if active_set == "cumulative":  # the cumulative state's non-zero weights are all active
+    theta = np.where(np.isin(np.arange(grid.size), idx), theta, 0.0)
+    state = state._replace(theta=jnp.asarray(theta))
+  query = np.linspace(-1, 1, 7)[:, None]
+  got = lu.all_preferences(ls, state, jnp.asarray(query))
+  np.testing.assert_allclose(np.asarray(got), _np_active_psi(grid, theta, np.arange(grid.size), query), rtol=1e-10,
+                             atol=1e-12)
+  part = lu.active_preferences(ls, state.theta[state.active.index], state.active, jnp.asarray(query))
+  np.testing.assert_allclose(np.asarray(part), _np_active_psi(grid, theta, idx, query), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("rule", ["sadpp", "lspi"])
+def test_fit_residual_and_bellman_error_equal_numpy(x64, rule):
+  """`fit_residual`: RMS over the valid rows of Ψ'_{k+1}(s, a) − t (t = y, or r̃ + γQ'_{k+1}(s', π));
+  `bellman_error`: eq. 5.10 over the batch with the full Ψ (V = L_ηΨ for LUDPP, max Q for LULSPI)."""
+  ls, grid, buffer, batches, state, (obs, act, rew, nxt) = _stage_setup(rule)
+  hp, active = HP.as_arrays(), state.active
+  rng = np.random.default_rng(8)
+  w = lu.valid_weights(buffer, buffer.data.reward.dtype)
+  quantity = jnp.asarray(rng.normal(size=28)) if rule == "sadpp" else jnp.asarray(rng.integers(0, 3, 28), jnp.int32)
+  reward = jnp.asarray(rng.normal(size=28))
+  theta_active = jnp.where(active.mask, jnp.asarray(rng.normal(size=32)), 0.0)
+  got = float(lu.fit_residual(ls, active, theta_active, buffer.data, 2, quantity, reward, w, hp))
+  idx, n = _used(active), len(act)
+  theta_new = np.zeros(grid.size)
+  theta_new[idx] = np.asarray(theta_active)[: len(idx)]
+  fitted = _np_active_psi(grid, theta_new, idx, obs)[np.arange(n), act]
+  if rule == "sadpp":
+    target = np.asarray(quantity)[:n]
+  else:
+    target = np.asarray(reward)[:n] + 0.9 * _np_active_psi(grid, theta_new, idx, nxt)[np.arange(n),
+                                                                                    np.asarray(quantity)[:n]]
+  np.testing.assert_allclose(got, np.sqrt(np.mean((fitted - target) ** 2)), rtol=1e-10)
+
+  new_state, _ = lu.update(ls, state, active, theta_active)
+  every = np.arange(grid.size)
+  b = batches[-1]
+  b_obs, b_rew, b_nxt = np.asarray(b.obs), np.asarray(b.reward), np.asarray(b.next_obs)
+  if rule == "sadpp":
+    value = lambda p: _np_log_sum_exp(p, 0.7)  # noqa: E731  L_η, eq. 3.11
+  else:
+    value = lambda p: p.max(1)  # noqa: E731
+  v_new = value(_np_active_psi(grid, np.asarray(new_state.theta), every, b_obs))
+  v_old = value(_np_active_psi(grid, np.asarray(state.theta), every, b_nxt))
+  ref = np.mean(np.abs(v_new - (b_rew + 0.9 * v_old)))
+  np.testing.assert_allclose(float(lu.bellman_error(ls, new_state, state, b, hp)), ref, rtol=1e-10)
