@@ -39,8 +39,11 @@ def iteration_summary(chunk_metrics: Mapping[str, Any], index: int = -1) -> dict
 
 
 def format_iteration_line(iteration: int, total: int, summary: Mapping, seconds: float) -> str:
-  """``iter   3/10  test reward mean ...  best ...  success k/B  dict ...  1.2s``."""
-  line = (f"iter {iteration:3d}/{total}  test reward mean {summary['reward_mean']:10.3f}  "
+  """``iter   2 (3/10)  test reward mean ...  best ...  success k/B  dict ...  1.2s``.
+
+  `iteration` is 0-based, the ``iteration`` column of metrics.csv, the plot's x-axis and
+  summary.json's indices; the bracket counts iterations done out of `total`."""
+  line = (f"iter {iteration:3d} ({iteration + 1}/{total})  test reward mean {summary['reward_mean']:10.3f}  "
           f"best {summary['reward_best']:10.3f}  success {summary.get('successes', 0)}/{summary['runs']}")
   if "dictionary_mean" in summary:
     line += f"  dict {summary['dictionary_mean']:7.1f}"
@@ -64,7 +67,7 @@ class LinePrinter:
             flush=True)
     first = info.iteration - n
     for j in range(n):
-      line = format_iteration_line(first + j + 1, info.total, iteration_summary(info.chunk_metrics, j), info.elapsed)
+      line = format_iteration_line(first + j, info.total, iteration_summary(info.chunk_metrics, j), info.elapsed)
       print(line, file=file, flush=True)
 
   def close(self) -> None:

@@ -255,7 +255,7 @@ def test_progress_callbacks(saved):
   lines = out.getvalue().splitlines()
   assert lines[0].startswith("compiled and ran the first chunk in")  # the fresh run's first chunk says so
   lines = lines[1:]
-  assert len(lines) == 10 and lines[-1].startswith("iter  10/10  test reward mean") and "success" in lines[-1]
+  assert len(lines) == 10 and lines[-1].startswith("iter   9 (10/10)  test reward mean") and "success" in lines[-1]
   err = io.StringIO()
   bar = ProgressBar(total=10, initial=0, file=err)
   for info in seen:

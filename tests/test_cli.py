@@ -21,7 +21,7 @@ def test_small_sweep_writes_metrics_plot_and_summary(tmp_path, capsys):
   ])
   assert code == 0
   printed = capsys.readouterr().out
-  assert "iter   3/3" in printed
+  assert "iter   2 (3/3)" in printed
   with open(out / "metrics.csv") as f:
     rows = list(csv.DictReader(f))
   assert len(rows) == 2 * 2 * 3  # runs × iterations
@@ -134,7 +134,7 @@ class _TTY(io.StringIO):
 def test_progress_bar_on_a_terminal(checkpointed):
   ckpt, code, out, err = checkpointed
   assert code == 0 and sorted(os.listdir(ckpt)) == ["2", "4"]
-  assert "iter   1/4" not in out  # the bar replaces the per-iteration lines
+  assert "iter   0 (1/4)" not in out  # the bar replaces the per-iteration lines
   assert "4/4" in err and "reward=" in err and "success=" in err
 
 
@@ -146,7 +146,7 @@ def test_checkpoint_then_resume_to_more_iterations_equals_one_straight_run(check
   assert cli.main([*SMALL, "--iterations", "6", "--checkpoint-every", "2", "--checkpoint-dir", ckpt, "--resume",
                    "--out", str(tmp_path / "resumed")]) == 0
   printed = capsys.readouterr().out
-  assert "resuming from iteration 4" in printed and "iter   5/6" in printed and "iter   1/6" not in printed
+  assert "resuming from iteration 4" in printed and "iter   4 (5/6)" in printed and "iter   0 (1/6)" not in printed
   straight, resumed = _rows(tmp_path / "straight" / "metrics.csv"), _rows(tmp_path / "resumed" / "metrics.csv")
   assert len(straight) == 2 * 2 * 6
   assert resumed == straight
