@@ -16,16 +16,15 @@ Scaling the reward by c is the same run as η → c·η, η_explore → c·η_ex
 targets and the ridge fit are linear in r; the ALD test does not see r), so the η grid is
 also the reward-scale grid. The base settings are a preset's (``--base thesis|default``,
 its learner options included; ``--prior`` overrides the prior), the dictionary capacity
-T·I·J so it cannot fill.
+T·I·J so it cannot fill. The grid syntax and the flat sweep are `dpp_jax.sweep.parse_grid`
+and `config_sweep`, the per-configuration summary `dpp_jax.studies.cap.tune_rows`.
 """
 
 from __future__ import annotations
 
 import argparse
-import itertools
 import os
 import sys
-import time
 
 from dpp_jax.xla_flags import configure_cpu
 
@@ -34,69 +33,14 @@ configure_cpu()
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-import envs_mjx  # noqa: E402
-from dpp_jax.hparams import HParams  # noqa: E402
+from dpp_jax.env import StepOnce  # noqa: E402
 from dpp_jax.learners import kdpp  # noqa: E402
 from dpp_jax.presets import get_preset  # noqa: E402
 from dpp_jax.results import device_name, write_json  # noqa: E402
-from dpp_jax.sweep import Sweep, make_sweep  # noqa: E402
+from dpp_jax.studies.cap import learner_settings, tune_rows  # noqa: E402
+from dpp_jax.sweep import config_sweep, parse_grid, timed_sweep  # noqa: E402
 from dpp_jax.train import TrainConfig, make_trainer  # noqa: E402
-
-from cap_study import StepOnce, env_params_for, learner_settings, rotation_degrees  # noqa: E402
-
-
-def parse_grid(entries: list[str]) -> list[dict]:
-  """The configurations of ``--grid`` entries: a list of {field: value} (the product of
-  the entries; the names of one entry share its values)."""
-  axes = []
-  for entry in entries:
-    names, sep, values = entry.partition("=")
-    names = [n.strip() for n in names.split(",") if n.strip()]
-    if not sep or not names:
-      raise ValueError(f"--grid {entry!r}: expected name=v1,v2 or name1,name2=v1,v2")
-    unknown = [n for n in names if n not in HParams._fields]
-    if unknown:
-      raise ValueError(f"--grid {entry!r}: unknown hyperparameter {unknown[0]!r}; known: {', '.join(HParams._fields)}")
-    try:
-      points = [float(v) for v in values.split(",") if v.strip()]
-    except ValueError:
-      raise ValueError(f"--grid {entry!r}: values must be numbers") from None
-    if not points:
-      raise ValueError(f"--grid {entry!r}: no values")
-    axes.append([{n: v for n in names} for v in points])
-  return [dict(kv for part in combo for kv in part.items()) for combo in itertools.product(*axes)] or [{}]
-
-
-def config_sweep(base: HParams, configs: list[dict], seeds: list[int]) -> Sweep:
-  """One flat `Sweep` over configs × seeds (config-major); validates every value first."""
-  parts = [make_sweep(base._replace(**cfg), seeds) for cfg in configs]
-  cat = lambda *xs: np.concatenate([np.asarray(x) for x in xs])  # noqa: E731
-  return Sweep(keys=jax.numpy.concatenate([p.keys for p in parts]),
-               hparams=jax.tree.map(lambda *xs: jax.numpy.concatenate(xs), *[p.hparams for p in parts]),
-               seeds=cat(*[p.seeds for p in parts]),
-               grid=[cfg for cfg in configs for _ in seeds],
-               host_hparams=jax.tree.map(cat, *[p.host_hparams for p in parts]))
-
-
-def summarise(configs: list[dict], seeds: list[int], metrics: dict, threshold_deg: float) -> list[dict]:
-  """Per configuration: rotation curves per seed and the best / final / success figures."""
-  rotation = rotation_degrees(metrics["test_reward"], 1.0).reshape(len(configs), len(seeds), -1)
-  shape = rotation.shape
-  field = lambda name: np.asarray(metrics[name]).reshape(shape)  # noqa: E731
-  rows = []
-  for i, cfg in enumerate(configs):
-    rot = rotation[i]
-    success = rot >= threshold_deg
-    rows.append(dict(
-      config=cfg, seeds=seeds, rotation_deg=rot.tolist(),
-      best_deg=float(rot.max(1).mean()), final_deg=float(rot[:, -1].mean()),
-      mean_over_iterations_deg=float(rot.mean()),
-      success_ever=float(success.any(1).mean()), success_final=float(success[:, -1].mean()),
-      success_rate=float(success.mean()),
-      explore_reward=field("explore_reward")[i].mean(0).tolist(),
-      dictionary_final=float(field("dictionary_size")[i][:, -1].mean()),
-      dictionary_full=bool(field("dictionary_full")[i].any()), nan=bool(field("nan")[i].any())))
-  return rows
+from envs_mjx.hand_tasks import cap_params, task_env  # noqa: E402
 
 
 def print_rows(rows: list[dict]) -> None:
@@ -146,21 +90,17 @@ def main(argv=None) -> dict:
   seeds, sweep = args.seed_list, args.sweep
   config = TrainConfig(iterations=args.iterations, rollouts=args.rollouts, steps=args.steps)
   learner_options = learner_settings(args.preset, config, prior=args.prior)
-  env = StepOnce(envs_mjx.make_env("bottle_cap", touch=not args.notouch))
+  env = StepOnce(task_env("cap", touch=not args.notouch))
   learner = kdpp(env.spec, **learner_options)
-  trainer = make_trainer(env, learner, config, env_params_for(env, 1.0, args.touch_scale))
+  trainer = make_trainer(env, learner, config, cap_params(env, 1.0, args.touch_scale))
   print(f"device {device_name()}, jax {jax.__version__}: {len(args.configs)} configs × {len(seeds)} seeds = "
         f"{sweep.size} runs of {args.iterations} × {args.rollouts}×{args.steps}, base {args.preset} "
         f"({learner_options})", flush=True)
-  start = time.perf_counter()
-  program = jax.jit(jax.vmap(trainer.train)).lower(sweep.keys, sweep.hparams).compile()
-  compile_s = time.perf_counter() - start
-  print(f"compiled in {compile_s:.1f} s", flush=True)
-  start = time.perf_counter()
-  _, metrics = jax.block_until_ready(program(sweep.keys, sweep.hparams))
-  run_s = time.perf_counter() - start
-  metrics = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
-  rows = summarise(args.configs, seeds, metrics, np.degrees(env.spec.success_threshold))
+  _, metrics, seconds = timed_sweep(trainer.train, sweep,
+                                    on_compiled=lambda s: print(f"compiled in {s:.1f} s", flush=True))
+  compile_s, run_s = seconds["compile_s"], seconds["run_s"]
+  metrics = {k: np.asarray(v) for k, v in metrics.items()}
+  rows = tune_rows(args.configs, seeds, metrics, np.degrees(env.spec.success_threshold))
   print(f"ran in {run_s:.1f} s")
   print_rows(rows)
   summary = dict(device=device_name(), jax=jax.__version__, argv=sys.argv[1:] if argv is None else list(argv),

@@ -1,24 +1,30 @@
-"""scripts/cap_study.py (thesis §5.3.1, Figs. 5.10–5.11): the --small study end to end.
+"""KDPP on the bottle cap (thesis §5.3.1, Figs. 5.10–5.11): scripts/cap_study.py --small end
+to end, and its saved policies restored by the library.
 
-One module-scoped run of ``main([--small, --out tmp])`` (both variants, 2 reps × 2
-iterations × 2 rollouts × 8 steps; ~70 s on this 2-core CPU, almost all of it tracing
-and compiling the two MJX programs), then checks of what it wrote: the JSON rows and
-their curve shapes, the dictionary sizes, the figures, and the saved policies restored
-through `restore_policy` (the recipe of the script's docstring). The t-SNE step needs
-scikit-learn (the ``test`` extra has it); without it the run skips the map and so do
-its checks.
+One module-scoped run of the script's ``main([--small, --out tmp])`` (both variants, 2
+reps × 2 iterations × 2 rollouts × 8 steps; ~70 s on this 2-core CPU, almost all of it
+tracing and compiling the two MJX programs), then checks of what it wrote: the JSON rows
+and their curve shapes, the dictionary sizes, the figures, and the saved policies restored
+through `dpp_jax.policy_io.restore_policy` with `envs_mjx.hand_tasks.env_from_meta` (the
+recipe of the script's docstring) and rolled out by `dpp_jax.studies.cap.greedy_rollout`.
+The t-SNE step needs scikit-learn (the ``test`` extra has it); without it the run skips
+the map and so do its checks.
 """
 
 import importlib.util
 import json
 import math
 import os
-import sys
+import runpy
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+
+from dpp_jax.policy_io import restore_policy
+from dpp_jax.studies.cap import greedy_rollout
+from envs_mjx.hand_tasks import env_from_meta
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(ROOT, "scripts", "cap_study.py")
@@ -28,11 +34,8 @@ REPS, ITERATIONS, ROLLOUTS, STEPS = 2, 2, 2, 8  # the script's --small sizes
 
 @pytest.fixture(scope="module")
 def study():
-  spec = importlib.util.spec_from_file_location("cap_study", SCRIPT)
-  module = importlib.util.module_from_spec(spec)
-  sys.modules["cap_study"] = module  # dataclasses resolve string annotations through it
-  spec.loader.exec_module(module)
-  return module
+  """The script's namespace (its `main` and `parse_args`), run as a module, not as __main__."""
+  return runpy.run_path(SCRIPT, run_name="cap_study")
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +45,7 @@ def small_run(study, tmp_path_factory):
   argv = ["--small", "--out", str(out)] + ([] if HAVE_SKLEARN else ["--tsne-points", "0"])
   # Module-scoped fixtures run outside conftest's per-test strict promotion: enter it here.
   with jax.numpy_dtype_promotion("strict"), jax.numpy_rank_promotion("raise"):
-    summary = study.main(argv)
+    summary = study["main"](argv)
   return out, summary, json.loads((out / "cap_study.json").read_text())
 
 
@@ -96,19 +99,25 @@ def test_tsne_map_of_the_touch_states(small_run):
 
 
 @pytest.mark.parametrize("variant, obs_size", [("touch", 32), ("notouch", 24)])
-def test_saved_policy_restores_with_its_metrics(study, small_run, variant, obs_size):
+def test_saved_policy_restores_with_its_metrics(small_run, variant, obs_size):
   out, _, written = small_run
   row = next(r for r in written["rows"] if r["variant"] == variant)
-  policy = study.restore_policy(str(out / f"policy_{variant}"))
-  assert policy.restored.step == ITERATIONS and policy.env.spec.obs_size == obs_size
+  policy = restore_policy(str(out / f"policy_{variant}"), env_from_meta)
+  assert policy.restored.step == policy.step == ITERATIONS and policy.env.spec.obs_size == obs_size
+  assert policy.env.touch == (variant == "touch") and policy.meta["extra"]["variant"] == variant
+  assert float(policy.env_params.reward_scale) == row["reward_scale"] == 1.0
   np.testing.assert_allclose(policy.restored.metrics["test_reward"], row["curves"]["test_reward"]["per_rep"][0],
                              rtol=1e-6)
   obs = policy.env.observe(policy.env_params, policy.env.reset(policy.env_params, jax.random.PRNGKey(0)))
   psi = policy.learner.preferences(policy.learner_state, policy.hparams, obs)
   assert psi.shape == (625,) and bool(jnp.all(jnp.isfinite(psi)))
   assert int(policy.learner_state.dictionary.size) == row["curves"]["dictionary_size"]["per_rep"][0][-1]
+  if variant == "touch":  # one short MJX rollout (compiling one costs ~20 s here)
+    traj = greedy_rollout(policy, steps=3)
+    assert traj["obs"].shape == (4, obs_size) and traj["action"].shape == (3,)
+    np.testing.assert_allclose(traj["rotation_deg"][-1], np.degrees(traj["reward"].sum()), rtol=1e-6, atol=1e-9)
 
 
 def test_bad_variant_is_refused_before_anything_compiles(study):
   with pytest.raises(SystemExit):
-    study.parse_args(["--variants", "touch,thumb"])
+    study["main"](["--variants", "touch,thumb"])
