@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from dpp_jax import HParams, make_sweep
-from dpp_jax.learners import deep_dpp, deep_fqi, kdpp, klspe, klspi
+from dpp_jax.features import rbf_grid
+from dpp_jax.learners import deep_dpp, deep_fqi, kdpp, klspe, klspi, lspe, lspi, ludpp, lulspi, sadpp
 from dpp_jax.learners.base import LOOP_FIELDS, check_swept_fields
 from dpp_jax.train import TrainConfig, make_trainer
 from toy_env import LineWorld
@@ -23,12 +24,18 @@ BASE = HParams(eta=1.0, eta_explore=2.0, gamma=0.9, sigma=0.1, tol=0.05, state_b
 MOVED = dict(eta=3.0, gamma=0.7, sigma=0.5, tol=0.3, state_bandwidth=0.3, action_bandwidth=0.4, beta=0.9,
              learning_rate=3e-2)
 
+GRID = rbf_grid(ENV.spec, low=-1, high=1, per_state_dim=7, state_width=0.5, action_width=0.6)
 LEARNERS = {
   "kdpp": lambda: kdpp(ENV.spec, capacity=32, prior="zero"),
   "klspi": lambda: klspi(ENV.spec, capacity=32, prior="zero"),
   "klspe": lambda: klspe(ENV.spec, capacity=32, prior="zero"),
   "deep_dpp": lambda: deep_dpp(ENV.spec, hidden=(8,), steps=5, batch_size=16),
   "deep_fqi": lambda: deep_fqi(ENV.spec, hidden=(8,), steps=5, batch_size=16),
+  "sadpp": lambda: sadpp(ENV.spec, grid=GRID),
+  "lspi": lambda: lspi(ENV.spec, grid=GRID),
+  "lspe": lambda: lspe(ENV.spec, grid=GRID),
+  "ludpp": lambda: ludpp(ENV.spec, grid=GRID, num_nearest=2, capacity=32),
+  "lulspi": lambda: lulspi(ENV.spec, grid=GRID, num_nearest=2, capacity=32),
 }
 
 

@@ -512,8 +512,9 @@ def linear_learner(rule: Rule, spec: EnvSpec, config: LinearConfig | None = None
     raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
   config = _make_config(config, overrides)
   ls = linear_spec(rule, spec, config)
+  fields = {"sadpp": ("eta", "gamma", "sigma"), "lspi": ("gamma", "sigma"), "lspe": ("gamma", "sigma", "beta")}[rule]
   return Learner(name=rule, init=functools.partial(init, ls), preferences=functools.partial(preferences, ls),
-                 fit=functools.partial(fit, ls), config=config)
+                 fit=functools.partial(fit, ls), config=config, hparam_fields=fields)
 
 
 def sadpp(spec: EnvSpec, config: LinearConfig | None = None, **overrides) -> Learner:

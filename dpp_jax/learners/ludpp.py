@@ -515,8 +515,9 @@ def local_learner(rule: Rule, spec: EnvSpec, config: LUDPPConfig | None = None, 
   elif overrides:
     config = dataclasses.replace(config, **overrides)
   ls = local_spec(rule, spec, config)
+  fields = ("eta", "gamma", "sigma") if rule == "sadpp" else ("gamma", "sigma")
   return Learner(name=ls.name, init=functools.partial(init, ls), preferences=functools.partial(preferences, ls),
-                 fit=functools.partial(fit, ls), config=config)
+                 fit=functools.partial(fit, ls), config=config, hparam_fields=fields)
 
 
 def ludpp(spec: EnvSpec, config: LUDPPConfig | None = None, **overrides) -> Learner:
