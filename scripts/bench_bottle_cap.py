@@ -23,7 +23,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import envs_mjx  # noqa: E402
-from bench_finger import make_rollouts  # noqa: E402  (scripts/ is on sys.path)
+from dpp_jax.evaluation import random_rollouts  # noqa: E402
 from dpp_jax.results import device_name  # noqa: E402
 
 
@@ -43,7 +43,7 @@ def main(argv=None):
   params = env.default_params()
   print(f"device {device_name()}, substeps/step {env.substeps}, steps/call {args.steps}")
   for b in batches:
-    fn = make_rollouts(env, args.steps, state_axis=0)
+    fn = random_rollouts(env, args.steps, state_axis=0)
     state = env.reset(params, jax.random.key(0))
     states = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), state)
     keys = jax.random.split(jax.random.key(1), b)

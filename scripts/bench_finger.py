@@ -23,38 +23,19 @@ from dpp_jax.xla_flags import configure_cpu
 configure_cpu()
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 import envs_mjx  # noqa: E402
 from envs_mjx import finger as finger_module  # noqa: E402
+from dpp_jax.evaluation import random_rollouts  # noqa: E402
 from dpp_jax.results import device_name  # noqa: E402
-
-
-def make_rollouts(env, steps: int, state_axis: int | None = None):
-  """Jitted (params, state, keys [B]) → (obs, rewards) [B, steps] of uniformly random actions.
-
-  A batch of B rollouts, one per key, from one start state, or (``state_axis=0``) from a
-  batch of start states [B].
-  """
-
-  def one(params, state, key):
-    actions = jax.random.randint(key, (steps,), 0, env.spec.num_actions, jnp.int32)
-
-    def body(s, a):
-      s2, r = env.step(params, s, a)
-      return s2, (env.observe(params, s2), r)
-
-    return jax.lax.scan(body, state, actions)[1]
-
-  return jax.jit(jax.vmap(one, in_axes=(None, state_axis, 0)))
 
 
 def bench_mjx(env, batch: int, steps: int, repeats: int) -> dict:
   params = env.default_params()
   state = env.reset(params, jax.random.key(0))
-  fn = make_rollouts(env, steps)
+  fn = random_rollouts(env, steps)
   keys = jax.random.split(jax.random.key(1), batch)
   t0 = time.perf_counter()
   compiled = fn.lower(params, state, keys).compile()
@@ -115,7 +96,7 @@ def bench_c(env, steps: int, closed_loop: bool) -> dict:
 def velocity_stats(env, batch: int = 256, steps: int = 50) -> None:
   params = env.default_params()
   state = env.reset(params, jax.random.key(0))
-  obs, _ = make_rollouts(env, steps)(params, state, jax.random.split(jax.random.key(1), batch))
+  obs, _ = random_rollouts(env, steps)(params, state, jax.random.split(jax.random.key(1), batch))
   vel = np.abs(np.asarray(obs)[..., [1, 5]])
   print(f"|θ̇| at step ends over {batch}×{steps} random steps: max {vel.max():.3f}, "
         f"99.9% {np.percentile(vel, 99.9):.3f}, 99% {np.percentile(vel, 99):.3f}, "

@@ -1,11 +1,15 @@
-"""scripts/finger_study.py at a tiny size: full SADPP (exact dual) on the hand's 3^12 grid."""
+"""scripts/finger_study.py at a tiny size (full SADPP, exact dual, on the hand's 3^12 grid), and
+`dpp_jax.studies.finger.merge_summaries` (the --merge of parts run apart)."""
 
 import json
 import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
+
+from dpp_jax.studies.finger import convergence, merge_summaries
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(ROOT, "scripts", "finger_study.py")
@@ -39,7 +43,7 @@ def test_sadpp_dual_refuses_random_initial_weights_before_compiling(tmp_path):
 
 
 def synthetic_summary(seeds, success, with_seeds=True):
-  """A finger_study summary of len(seeds) reps × 3 iterations (what `report` writes)."""
+  """A finger_study summary of len(seeds) reps × 3 iterations (what `study_summary` writes)."""
   reps = len(seeds)
   part = dict(device="cpu:test", jax="0", algo="ludpp", grid_size=100, num_nearest=5, capacity=50, solver="dual",
               iterations=3, rollouts=1, steps=2, hparams=dict(eta=1e-4), reps=reps, sequential=True,
@@ -52,12 +56,9 @@ def synthetic_summary(seeds, success, with_seeds=True):
 
 
 def test_merge_summaries_orders_reps_by_seed_and_recomputes_convergence():
-  sys.path.insert(0, os.path.join(ROOT, "scripts"))
-  import finger_study
-
   late = synthetic_summary([2], [[0, 1, 1]], with_seeds=False)
   early = synthetic_summary([0, 1], [[1, 1, 1], [0, 0, 1]])
-  merged = finger_study.merge_summaries([late, early], first_seeds=[2, 0])
+  merged = merge_summaries([late, early], first_seeds=[2, 0])
   assert merged["seeds"] == [0, 1, 2] and merged["reps"] == 3
   assert merged["curves"]["test_reward"] == [[-0.0] * 3, [-1.0] * 3, [-2.0] * 3]
   assert merged["first_success"] == [1, 3, 2] and merged["converged_from"] == [1, 3, 2]
@@ -65,8 +66,14 @@ def test_merge_summaries_orders_reps_by_seed_and_recomputes_convergence():
   assert merged["active_fraction_mean"] == (10 + 11 + 12) / 3 / 100
   assert merged["seconds_per_iteration"] == 1.0  # 9 s over 3 reps × 3 iterations
   with pytest.raises(ValueError, match="share seeds"):
-    finger_study.merge_summaries([early, early])
+    merge_summaries([early, early])
   with pytest.raises(ValueError, match="differ in"):
-    finger_study.merge_summaries([early, dict(synthetic_summary([5], [[0, 0, 0]]), num_nearest=7)])
+    merge_summaries([early, dict(synthetic_summary([5], [[0, 0, 0]]), num_nearest=7)])
   with pytest.raises(ValueError, match="no seeds"):
-    finger_study.merge_summaries([early, late])
+    merge_summaries([early, late])
+
+
+def test_convergence_is_the_first_success_and_the_first_iteration_of_lasting_success():
+  success = np.array([[0, 1, 0, 1], [0, 0, 0, 0], [1, 1, 1, 1]], bool)
+  first, stable = convergence(success)
+  assert first.tolist() == [2, 0, 1] and stable.tolist() == [4, 0, 1]
