@@ -41,7 +41,7 @@ from dpp_jax import checkpoint as ckpt  # noqa: E402
 from dpp_jax import learners as learner_registry  # noqa: E402
 from dpp_jax.hparams import HParams, check_hparams_shapes  # noqa: E402
 from dpp_jax.learners.base import check_swept_fields  # noqa: E402
-from dpp_jax.presets import get_preset  # noqa: E402
+from dpp_jax.presets import default_preset_name, env_preset, library_default_preset  # noqa: E402
 from dpp_jax.progress import LinePrinter, ProgressBar, wants_bar  # noqa: E402
 from dpp_jax.resources import check_run_fits  # noqa: E402
 from dpp_jax.results import metrics_rows, plot_learning_curves, write_csv, write_json  # noqa: E402
@@ -133,7 +133,7 @@ def _learner_capacity(learner):
 
 def help_epilog() -> str:
   """The algorithms, environments and presets (with their values) for ``--help``."""
-  from dpp_jax.presets import PRESETS
+  from dpp_jax.presets import ENV_PRESETS
 
   families = {
     "kernel dictionary (--capacity, --ridge, --prior, --regularizer)": learner_registry.KERNEL_ALGOS,
@@ -147,15 +147,18 @@ def help_epilog() -> str:
   except ImportError:
     envs = "(envs_mjx is not installed)"
   lines += ["", f"environments (--env): {envs}; reacher: --dof, --angles, --kinematics, --actions; "
-            "pendulum: --torques", "", "presets (--preset; values for --dof 5, flags override them):"]
-  for name, make in PRESETS.items():
-    preset = make(5)
-    t, hp = preset.train, preset.hparams
-    values = " ".join(f"{k}={v:g}" for k, v in hp._asdict().items() if k in (
-      "eta", "eta_explore", "gamma", "sigma", "tol", "state_bandwidth", "action_bandwidth"))
-    learner = " ".join(f"{k}={v}" for k, v in preset.learner.items())
-    lines.append(f"  {name}: T={t.iterations} I={t.rollouts} J={t.steps} {values} {learner}")
-  lines.append("  (at --dof >= 20 the thesis presets use I=10, TOL=0.05 and capacity 4096)")
+            "pendulum: --torques", "", "presets (--preset, by environment; the first is the env's default; flags "
+            "override them; reacher values at --dof 5):"]
+  for env_name, presets in ENV_PRESETS.items():
+    for name in presets:
+      preset = env_preset(name, env_name)
+      t, hp = preset.train, preset.hparams
+      values = " ".join(f"{k}={v:g}" for k, v in hp._asdict().items() if k in (
+        "eta", "eta_explore", "gamma", "sigma", "tol", "state_bandwidth", "action_bandwidth"))
+      learner = " ".join(f"{k}={v}" for k, v in preset.learner.items())
+      lines.append(f"  {env_name} {name}: T={t.iterations} I={t.rollouts} J={t.steps} {values} {learner}")
+  lines.append("  (at --dof >= 20 the reacher's thesis presets use I=10, TOL=0.05 and capacity 4096; an env "
+               "without presets runs HParams() and TrainConfig() with J = its horizon)")
   return "\n".join(lines)
 
 
@@ -179,7 +182,8 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--torques", choices=["three", "nine"], default="three",
                  help="pendulum torque set: {-1,0,1} (§3.3) or {-2,-1.5,...,2} (§4.2.1)")
   p.add_argument("--algo", default="kdpp", help=f"learner: {', '.join(learner_registry.LEARNERS)}")
-  p.add_argument("--preset", default="default", help="settings preset: default or thesis (flags override)")
+  p.add_argument("--preset", default=None,
+                 help="settings preset of --env (flags override; the list below); default: the env's first")
   p.add_argument("--iterations", "-T", type=int, help="T, learning iterations")
   p.add_argument("--rollouts", "-I", type=int, help="I, rollouts per iteration")
   p.add_argument("--steps", "-J", type=int, help="J, steps per rollout")
@@ -280,22 +284,33 @@ def _hparam_grid(args, base: HParams) -> tuple[HParams, dict]:
   return base, grid
 
 
+def _preset_name(args) -> str:
+  return args.preset or default_preset_name(args.env) or "none (library defaults)"
+
+
+def _preset(args, env):
+  """--preset of --env (its default preset without the flag; `presets.ENV_PRESETS`), or, for
+  an environment without presets, the library defaults with J = its horizon."""
+  name = args.preset or default_preset_name(args.env)
+  if name is None:
+    return library_default_preset(env.spec.horizon)
+  return env_preset(name, args.env, dof=args.dof if args.env == "reacher" else None)
+
+
 def _prepare(args, argv) -> _Run:
   """Every check of the arguments, the environment, the learner and the run's memory.
 
   Raises ValueError / TypeError with the message `main` prints; nothing is compiled yet."""
   _check_env_flags(args.env, _given_flags(argv))
-  preset = get_preset(args.preset, args.dof)
+  env = build_env(args)
+  preset = _preset(args, env)
   given = dict(iterations=args.iterations, rollouts=args.rollouts, steps=args.steps)
   train_cfg = dataclasses.replace(preset.train, **{k: v for k, v in given.items() if v is not None},
                                   stop_at_success=args.stop_at_success, keep_best=args.keep_best)
   base, grid = _hparam_grid(args, preset.hparams)
   _check_seeds(args.seed_offset, args.seeds)
   sweep = make_sweep(base, range(args.seed_offset, args.seed_offset + args.seeds), grid)
-  env = build_env(args)
   check_hparams_shapes(sweep.hparams, env.spec, batch_shape=(sweep.size,))
-  if args.env != "reacher" and args.steps is None:  # the preset's J is the reacher's
-    train_cfg = dataclasses.replace(train_cfg, steps=env.spec.horizon)
   if args.algo not in learner_registry.LEARNERS:
     raise ValueError(f"unknown algo {args.algo!r}; available: {', '.join(learner_registry.LEARNERS)}")
   learner = learner_registry.make_learner(args.algo, env.spec, **learner_options(args, env, preset, train_cfg))
@@ -310,7 +325,7 @@ def _announce(args, run: _Run, checkpointer, resumed) -> None:
   if args.quiet:
     return
   cfg = run.train_cfg
-  print(f"dpp-train: {run.learner.name} on {run.env.spec.name}, {run.sweep.size} run(s) "
+  print(f"dpp-train: {run.learner.name} on {run.env.spec.name}, preset {_preset_name(args)}, {run.sweep.size} run(s) "
         f"(T={cfg.iterations}, I={cfg.rollouts}, J={cfg.steps}), devices: {jax.devices()}")
   if resumed is not None:
     print(f"dpp-train: resuming from iteration {resumed.step} in {checkpointer.directory}")
@@ -350,7 +365,7 @@ def _summary(args, run: _Run, metrics, seconds, checkpointer, resumed) -> dict:
   ever = success.any(axis=1)
   first = np.where(ever, success.argmax(axis=1), -1)
   summary = {
-    "algo": learner.name, "env": run.env.spec.name, "preset": args.preset,
+    "algo": learner.name, "env": run.env.spec.name, "preset": _preset_name(args),
     "train_config": dataclasses.asdict(run.train_cfg), "learner_config": dataclasses.asdict(learner.config),
     "runs": run.sweep.size, "seconds": seconds[-1],
     "success_ever_rate": float(ever.mean()), "success_final_rate": float(success[:, -1].mean()),

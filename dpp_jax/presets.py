@@ -74,7 +74,77 @@ def default_preset(dof: int) -> Preset:
 PRESETS = {"thesis": thesis_preset, "thesis-literal": thesis_literal_preset, "default": default_preset}
 
 
+def pendulum_thesis_preset() -> Preset:
+  """§3.3 (Fig. 3.2): SADPP's α = σ = 0.01, γ = 0.95, η = η_explore = 0.01, 30 iterations of
+  5 rollouts of 200 steps (the longest rollout of the study of Fig. 3.2; the thesis states
+  no T or I for it). For the RBF-grid learners; the kernel options are the reacher's."""
+  return Preset(
+    train=TrainConfig(iterations=30, rollouts=5, steps=200),
+    hparams=HParams(eta=0.01, eta_explore=0.01, gamma=0.95, sigma=0.01),
+    learner=dict(capacity=1024, ridge="feature", prior="zero", regularizer="sigma2"),
+  )
+
+
+def finger_thesis_preset() -> Preset:
+  """§4.3.3: LUDPP on the PAM finger with "other parameters as same as the simulation
+  tasks'" (§4.2.1: η = 1e-4, γ = 0.95, σ = 0.01), η_explore = 0.01, 20 iterations of 5
+  rollouts × 50 steps."""
+  return Preset(
+    train=TrainConfig(iterations=20, rollouts=5, steps=50),
+    hparams=HParams(eta=1e-4, eta_explore=0.01, gamma=0.95, sigma=0.01),
+    learner=dict(capacity=1024, ridge="feature", prior="zero", regularizer="sigma2"),
+  )
+
+
+def bottle_cap_thesis_preset() -> Preset:
+  """§5.3.1: KDPP with "the same parameters as used in the simulation experiment" (the
+  n ≥ 20 row of §5.2.1: σ = 0.1, TOL = 0.05, η = η_explore = 0.01, γ = 0.95), 10 iterations
+  of 10 rollouts × 50 steps, capacity T·I·J (never full). The reacher's `thesis` reading
+  (ρ_a on raw radian increments) has no meaning for the cap's valve actions, so this is
+  the literal reading, which `scripts/cap_study.py` runs by default (docs/results_hand.md)."""
+  reacher = thesis_literal_preset(20)
+  return Preset(train=TrainConfig(iterations=10, rollouts=10, steps=50), hparams=reacher.hparams,
+                learner=dict(reacher.learner, capacity=5000))
+
+
+# Presets by environment: name -> factory(**env options the preset depends on). The
+# first name of each environment is its default (what `dpp-train` uses without --preset).
+ENV_PRESETS: dict[str, dict[str, Any]] = {
+  "reacher": {"default": default_preset, "thesis": thesis_preset, "thesis-literal": thesis_literal_preset},
+  "pendulum": {"thesis": pendulum_thesis_preset},
+  "finger": {"thesis": finger_thesis_preset},
+  "bottle_cap": {"thesis": bottle_cap_thesis_preset},
+}
+
+
+def default_preset_name(env: str) -> str | None:
+  """The preset `dpp-train` uses for `env` without --preset, or None (library defaults)."""
+  return next(iter(ENV_PRESETS.get(env, {})), None)
+
+
+def env_preset(name: str, env: str, *, dof: int | None = None) -> Preset:
+  """The preset `name` of environment `env` (a name `envs_mjx.make_env` accepts).
+
+  The reacher's presets depend on its DOF (`dof`, default 5); the others take none.
+
+  Raises:
+    ValueError: `env` has no preset `name` (the message lists the ones it has).
+  """
+  presets = ENV_PRESETS.get(env, {})
+  if name not in presets:
+    known = ", ".join(presets) or "none: flags and the library defaults (HParams(), TrainConfig())"
+    raise ValueError(f"no preset {name!r} for env {env!r}; its presets: {known}")
+  return presets[name](5 if dof is None else dof) if env == "reacher" else presets[name]()
+
+
+def library_default_preset(horizon: int) -> Preset:
+  """What an environment without presets gets: `HParams()`, `TrainConfig()` with J = its
+  horizon, and the kernel learners' defaults."""
+  return Preset(train=TrainConfig(steps=horizon), hparams=HParams(), learner={})
+
+
 def get_preset(name: str, dof: int) -> Preset:
+  """The reacher's preset `name` at `dof` DOF (`env_preset` for any environment)."""
   if name not in PRESETS:
     raise ValueError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
   return PRESETS[name](dof)

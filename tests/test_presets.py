@@ -26,3 +26,35 @@ def test_thesis_differs_from_the_literal_reading_in_two_choices_only():
 def test_unknown_preset_names_the_known_ones():
   with pytest.raises(ValueError, match="thesis-literal"):
     get_preset("thesis_literal", 5)
+
+
+def test_presets_are_keyed_by_environment():
+  from dpp_jax.presets import ENV_PRESETS, default_preset_name, env_preset
+
+  assert env_preset("thesis", "reacher", dof=20) == get_preset("thesis", 20)
+  pend = env_preset("thesis", "pendulum")
+  assert (pend.train.steps, pend.hparams.sigma, pend.hparams.eta) == (200, 0.01, 0.01)  # §3.3
+  finger = env_preset("thesis", "finger")
+  assert (finger.train.iterations, finger.train.rollouts, finger.train.steps, finger.hparams.eta) == (20, 5, 50, 1e-4)
+  cap = env_preset("thesis", "bottle_cap")
+  assert (cap.train.iterations, cap.train.rollouts, cap.hparams.tol, cap.hparams.action_bandwidth) == (10, 10, 0.05, 1.0)
+  assert default_preset_name("reacher") == "default" and default_preset_name("pendulum") == "thesis"
+  assert default_preset_name("reacher_primitives") is None
+  with pytest.raises(ValueError, match="no preset 'default' for env 'pendulum'; its presets: thesis"):
+    env_preset("default", "pendulum")
+  with pytest.raises(ValueError, match="library defaults"):
+    env_preset("thesis", "reacher_primitives")
+  assert set(ENV_PRESETS) <= {"reacher", "pendulum", "finger", "bottle_cap"}
+
+
+def test_cli_uses_the_environments_preset(tmp_path, capsys):
+  from dpp_jax import cli
+
+  code = cli.main(["--env", "pendulum", "--algo", "sadpp", "--rbf-per-dim", "3", "-T", "1", "-I", "1", "-J", "5",
+                   "--seeds", "1", "--quiet", "--out", str(tmp_path)])
+  assert code == 0
+  import json
+  summary = json.loads((tmp_path / "summary.json").read_text())
+  assert summary["preset"] == "thesis" and summary["train_config"]["steps"] == 5
+  assert cli.main(["--env", "pendulum", "--preset", "default", "--out", str(tmp_path / "b")]) == 2
+  assert "no preset 'default' for env 'pendulum'" in capsys.readouterr().err
