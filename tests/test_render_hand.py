@@ -1,4 +1,5 @@
-"""scripts/render_hand.py: headless frames of the finger and bottle-cap tasks.
+"""Headless frames of the finger and bottle-cap tasks: scripts/render_hand.py end to end and
+`envs_mjx.render` (the render model, the policy restored from a checkpoint).
 
 MuJoCo picks its OpenGL backend from MUJOCO_GL when it is first imported, and this test
 process may import mujoco (other test modules do) before any choice could be made here,
@@ -9,7 +10,6 @@ Each run is tiny (64×48 frames, 3 steps, no learning) and checks that the files
 and show the model.
 """
 
-import importlib.util
 import json
 import os
 import subprocess
@@ -32,14 +32,14 @@ def run_script(backend, *args, timeout=180):
                         cwd=ROOT)
 
 
-def load_script():
-  """The script as a module (its top level imports no mujoco: safe in this process)."""
-  if "render_hand" not in sys.modules:
-    spec = importlib.util.spec_from_file_location("render_hand", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["render_hand"] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-  return sys.modules["render_hand"]
+def import_render():
+  """envs_mjx.render (it imports mujoco: skips where mujoco does not import with this
+  process's MUJOCO_GL)."""
+  try:
+    from envs_mjx import render
+  except Exception as e:  # noqa: BLE001 -- MUJOCO_GL=osmesa without libOSMesa: AttributeError from PyOpenGL
+    pytest.skip(f"mujoco does not import with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: {type(e).__name__}: {e}")
+  return render
 
 
 @pytest.fixture(scope="module")
@@ -105,15 +105,15 @@ def save_untrained_checkpoint(directory, runs=2):
 
 
 def test_render_model_keeps_the_env_kinematics():
-  try:
-    import mujoco
-  except Exception as e:  # noqa: BLE001 -- MUJOCO_GL=osmesa without libOSMesa: AttributeError from PyOpenGL
-    pytest.skip(f"mujoco does not import with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: {type(e).__name__}: {e}")
-  script = load_script()
+  render = import_render()
+  import mujoco
+
+  from envs_mjx.hand_tasks import TASKS, task_env
+
   rng = np.random.default_rng(0)
-  for task in script.TASKS:
-    env = script.make_env(task)
-    m_env, m_render = env.mj_model, script.render_model(task, env)
+  for task in TASKS:
+    env = task_env(task)
+    m_env, m_render = env.mj_model, render.render_model(task, env)
     d_env, d_render = mujoco.MjData(m_env), mujoco.MjData(m_render)
     d_env.qpos[:] = d_render.qpos[:] = rng.uniform(0.0, 0.3, m_env.nq)
     mujoco.mj_forward(m_env, d_env)
@@ -121,6 +121,22 @@ def test_render_model_keeps_the_env_kinematics():
     np.testing.assert_allclose(d_render.xpos, d_env.xpos, atol=1e-12)
     np.testing.assert_allclose(d_render.xquat, d_env.xquat, atol=1e-12)
     assert m_render.nbody == m_env.nbody and m_render.nsite == m_env.nsite
+
+
+def test_checkpoint_policy_picks_a_run_of_its_task(tmp_path):
+  """No GL: `envs_mjx.render.checkpoint_policy` restores run 1 of a batched finger
+  checkpoint (through `dpp_jax.policy_io.restore_policy`) and refuses the other task."""
+  render = import_render()
+  ck = tmp_path / "ck"
+  save_untrained_checkpoint(ck)
+  env, policy = render.checkpoint_policy("finger", str(ck), run=1)
+  assert env.spec.name == "finger" and policy.kind == "greedy"
+  assert (policy.info["run"], policy.info["runs"], policy.info["step"], policy.info["algo"]) == (1, 2, 0, "ludpp")
+  np.testing.assert_allclose(policy.hparams.eta, 1e-4)
+  with pytest.raises(ValueError, match="not of --task cap"):
+    render.checkpoint_policy("cap", str(ck))
+  with pytest.raises(ValueError, match="run 2 is out of range"):
+    render.checkpoint_policy("finger", str(ck), run=2)
 
 
 def test_cap_random_policy_renders(gl, tmp_path):
