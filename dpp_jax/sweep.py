@@ -86,6 +86,29 @@ def _check_distinct(name: str, values: np.ndarray, dtype) -> None:
     seen[k] = i
 
 
+def _grid_rows(grid: dict, seeds: list[int]) -> tuple[list[dict], list[int]]:
+  """Run r: grid point r // S (Cartesian product, first field slowest), seed r % S."""
+  names = list(grid)
+  points = list(itertools.product(*(grid[n] for n in names))) or [()]
+  rows = [dict(zip(names, point)) for point in points for _ in seeds]
+  return rows, [seed for _ in points for seed in seeds]
+
+
+def _columns(base: HParams, grid: dict, rows: list[dict]) -> HParams:
+  """float64 [B, ...] columns: the grid's values per run, `base` broadcast elsewhere."""
+  columns = {}
+  for field in HParams._fields:
+    if field in grid:
+      try:
+        columns[field] = np.asarray([row[field] for row in rows], dtype=np.float64)
+      except (TypeError, ValueError) as e:
+        raise ValueError(f"hyperparameter {field!r}: grid values must be numbers of one shape ({e})") from e
+    else:
+      value = np.asarray(getattr(base, field), dtype=np.float64)
+      columns[field] = np.broadcast_to(value, (len(rows),) + value.shape)
+  return HParams(**columns)
+
+
 def make_sweep(base: HParams, seeds: Iterable[int], grid: Mapping[str, Sequence[float]] | None = None, *,
                spec=None, learner=None) -> Sweep:
   """The Cartesian product of `grid` values × seeds, on top of `base`.
@@ -101,8 +124,8 @@ def make_sweep(base: HParams, seeds: Iterable[int], grid: Mapping[str, Sequence[
 
   Raises:
     ValueError: unknown field, a field `learner` does not read, empty list, duplicate
-      values, a seed outside uint32, a shape that does not fit, or any value out of range in float64 or in the run's
-      dtype (before tracing).
+      values, a seed outside uint32, a shape that does not fit, or any value out of range
+      in float64 or in the run's dtype (before tracing).
   """
   grid = dict(grid or {})
   for name, values in grid.items():
@@ -117,27 +140,11 @@ def make_sweep(base: HParams, seeds: Iterable[int], grid: Mapping[str, Sequence[
     raise TypeError(f"base must be dpp_jax.HParams, got {type(base).__name__}")
   validate_hparams(base)
   _check_scalar_shapes(base, "base")
-  names = list(grid)
-  points = list(itertools.product(*(grid[n] for n in names))) or [()]
-  rows, run_seeds = [], []
-  for point in points:
-    for seed in seeds:
-      rows.append(dict(zip(names, point)))
-      run_seeds.append(seed)
-  columns = {}
-  for field in HParams._fields:
-    if field in grid:
-      try:
-        columns[field] = np.asarray([row[field] for row in rows], dtype=np.float64)
-      except (TypeError, ValueError) as e:
-        raise ValueError(f"hyperparameter {field!r}: grid values must be numbers of one shape ({e})") from e
-    else:
-      value = np.asarray(getattr(base, field), dtype=np.float64)
-      columns[field] = np.broadcast_to(value, (len(rows),) + value.shape)
-  hp_np = HParams(**columns)
+  rows, run_seeds = _grid_rows(grid, seeds)
+  hp_np = _columns(base, grid, rows)
   validate_hparams(hp_np)
   dtype = run_dtype()
-  for name in names:
+  for name in grid:
     values = np.asarray(grid[name], np.float64)
     if values.ndim > (1 if name.endswith("bandwidth") else 0) + 1:
       raise ValueError(f"hyperparameter {name!r}: grid values have shape {list(values.shape[1:])}: allowed scalars"
