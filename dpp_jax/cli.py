@@ -30,7 +30,7 @@ import tempfile
 import warnings
 from typing import Any, NamedTuple
 
-from dpp_jax.xla_flags import configure_cpu
+from dpp_jax.xla_flags import configure_cpu, enable_compilation_cache
 
 configure_cpu()
 
@@ -218,6 +218,10 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--keep-checkpoints", type=int, default=3, help="newest checkpoints kept (default: 3)")
   p.add_argument("--resume", action="store_true",
                  help="continue from the newest good checkpoint in --checkpoint-dir (same settings; --iterations may grow)")
+  p.add_argument("--compile-cache", metavar="DIR",
+                 help="persistent XLA compilation cache (default: $DPP_JAX_COMPILATION_CACHE or ~/.cache/dpp_jax/xla): "
+                      "a second run of the same shapes skips compilation")
+  p.add_argument("--no-compile-cache", action="store_true", help="compile every program afresh")
   p.add_argument("--on-nan", choices=["continue", "stop"], default="continue",
                  help="when a run flags NaN/Inf: finish all runs (default) or stop at once, keeping the last good checkpoint")
   return p
@@ -431,6 +435,11 @@ def main(argv=None) -> int:
   except (ValueError, TypeError) as e:
     print(f"dpp-train: error: {e}", file=sys.stderr)
     return 2
+  if not args.no_compile_cache:
+    try:
+      enable_compilation_cache(args.compile_cache)
+    except OSError as e:  # an unwritable cache slows the run down, it does not stop it
+      print(f"dpp-train: warning: no compilation cache ({e}); compiling afresh", file=sys.stderr)
   trainer = make_trainer(run.env, run.learner, run.train_cfg)
   try:
     chunk, checkpointer, meta, resumed = _setup_checkpoints(args, run.env, run.learner, trainer, run.train_cfg,

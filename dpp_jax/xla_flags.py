@@ -40,3 +40,26 @@ def _jaxlib_before(major: int, minor: int) -> bool:
     return False
   parts = [int(p) for p in version.split(".")[:2] if p.isdigit()]
   return tuple(parts) < (major, minor)
+
+
+DEFAULT_CACHE_DIR = os.path.join(os.path.expanduser("~"), ".cache", "dpp_jax", "xla")
+
+
+def enable_compilation_cache(path: str | None = None) -> str:
+  """Turns on JAX's persistent compilation cache in `path` (default: the environment
+  variable ``DPP_JAX_COMPILATION_CACHE``, else ``~/.cache/dpp_jax/xla``) and returns it.
+
+  A program compiled once (same shapes, static config, jax/jaxlib and XLA flags) is then
+  loaded from disk by later processes instead of compiled again: `dpp-train` calls this
+  unless ``--no-compile-cache`` is given (docs/benchmarks.md measures what it saves).
+  Every program is cached, however quickly it compiled. Call before the first
+  compilation; later calls only change the directory.
+  """
+  import jax
+
+  path = path or os.environ.get("DPP_JAX_COMPILATION_CACHE") or DEFAULT_CACHE_DIR
+  os.makedirs(path, exist_ok=True)
+  jax.config.update("jax_compilation_cache_dir", path)
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+  jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+  return path

@@ -8,6 +8,12 @@ Reference tests that need float64 use the `x64` fixture (jax.enable_x64 context)
 import os
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+# dpp-train's persistent compilation cache (tests call cli.main): one fresh directory per
+# test process, never the user's ~/.cache, so no run depends on an earlier one.
+if "DPP_JAX_COMPILATION_CACHE" not in os.environ:
+  import tempfile
+
+  os.environ["DPP_JAX_COMPILATION_CACHE"] = tempfile.mkdtemp(prefix="dpp-jax-xla-cache-")
 
 from dpp_jax.xla_flags import configure_cpu  # noqa: E402
 

@@ -45,3 +45,27 @@ def test_a_batch_of_the_wrong_shape_is_refused_at_the_buffer():
     buffer_add(buffer, good._replace(reward=jnp.zeros((2, 1))))
   with pytest.raises(AssertionError, match="shape"):  # another env's observation size
     buffer_add(buffer, good._replace(obs=jnp.zeros((2, 4)), next_obs=jnp.zeros((2, 4))))
+
+
+def test_compilation_cache_is_written_and_read_back(tmp_path):
+  """`enable_compilation_cache`: a compiled program lands in the directory, and a second
+  process compiling the same program loads it (JAX reports a cache hit)."""
+  import subprocess
+  import sys
+
+  script = (
+    "import jax, jax.numpy as jnp, logging\n"
+    "from dpp_jax.xla_flags import enable_compilation_cache\n"
+    f"enable_compilation_cache({str(tmp_path)!r})\n"
+    "jax.config.update('jax_explain_cache_misses', True)\n"
+    "f = jax.jit(lambda x: jnp.sin(x) @ x)\n"
+    "f(jnp.ones((8, 8))).block_until_ready()\n"
+  )
+  env = dict(__import__("os").environ, JAX_LOGGING_LEVEL="DEBUG")
+  first = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
+  assert first.returncode == 0, first.stderr
+  entries = list(tmp_path.iterdir())
+  assert any("jit__lambda" in p.name for p in entries), entries
+  second = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
+  assert second.returncode == 0, second.stderr
+  assert "Persistent compilation cache hit" in second.stderr
