@@ -344,7 +344,13 @@ def dictionary_insert(
   one = lambda x: x[None]  # the loop runs B = 1 insertion here; vmap enlarges B
   final = jax.tree.map(lambda x: x[0], _insert_loop(
       jax.tree.map(one, init), one(candidates), one(valid), one(threshold), one(rho)))
+  return _grown(dictionary, final, candidates), final.size - dictionary.size
 
+
+def _grown(dictionary: KernelDictionary, final: "_InsertCarry", candidates) -> KernelDictionary:
+  """The dictionary after the insertion loop: the added points in slots [size, final.size)
+  and their factor rows; every other slot unchanged."""
+  capacity = dictionary.points.shape[0]
   slots = jnp.arange(capacity, dtype=jnp.int32)
   new = (slots >= dictionary.size) & (slots < final.size)
   source = jnp.where(new, final.source, 0)
@@ -353,14 +359,13 @@ def dictionary_insert(
   new_rows = jnp.where(slots[None, :] <= slots[:, None], final.z[:, source].T, 0)
   chol = jnp.where(new[:, None], new_rows, dictionary.chol)
   points = jnp.where(new[:, None], candidates[source], dictionary.points)
-  grown = KernelDictionary(
+  return KernelDictionary(
       points=points,
       mask=slots < final.size,
       size=final.size,
       chol=chol,
       full=dictionary.full | (final.has_next & (final.size >= capacity)),
   )
-  return grown, final.size - dictionary.size
 
 
 def dictionary_features_batch(dictionary: KernelDictionary, x: ArrayLike,

@@ -176,6 +176,17 @@ class RBFGrid:
       raise ValueError(f"grid does not match spec {spec.name!r}: build it with rbf_grid(spec, ...)")
 
 
+def _action_axes(table: np.ndarray, action_mode: str):
+  """(columns, centres) of the grid's action axes: one per table column at its distinct
+  values (``"per_dim"``), or one axis with a centre per distinct row (``"per_action"``)."""
+  if action_mode == "per_dim":
+    columns = tuple((j,) for j in range(table.shape[1]))
+    return columns, tuple(tuple((float(v),) for v in np.unique(table[:, j])) for j in range(table.shape[1]))
+  if action_mode == "per_action":
+    return (tuple(range(table.shape[1])),), (tuple(_floats(row) for row in np.unique(table, axis=0)),)
+  raise ValueError(f"action_mode must be 'per_dim' or 'per_action', got {action_mode!r}")
+
+
 def rbf_grid(
     spec: EnvSpec,
     *,
@@ -224,14 +235,7 @@ def rbf_grid(
   state_centers = tuple(
     _floats(np.linspace(lo[d], hi[d], int(counts[d])) / spec.obs_scale[d]) for d in range(d_s))
   table = spec.action_table
-  if action_mode == "per_dim":
-    columns = tuple((j,) for j in range(table.shape[1]))
-    centers = tuple(tuple((float(v),) for v in np.unique(table[:, j])) for j in range(table.shape[1]))
-  elif action_mode == "per_action":
-    columns = (tuple(range(table.shape[1])),)
-    centers = (tuple(_floats(row) for row in np.unique(table, axis=0)),)
-  else:
-    raise ValueError(f"action_mode must be 'per_dim' or 'per_action', got {action_mode!r}")
+  columns, centers = _action_axes(table, action_mode)
   return RBFGrid(
     obs_scale=_floats(spec.obs_scale),
     action_table=tuple(_floats(row) for row in table),
