@@ -72,7 +72,7 @@ for s in "$@"; do
     # (envs_mjx.reacher.success_step_bound); 20 and 40 take the preset's I = 10, TOL = 0.05, C = 4096.
     reading_kdpp) stage reading_kdpp 560 python3 scripts/reading_study.py --algos kdpp \
                     --dofs "${READING_DOFS:-10,20,40}" --angles relative --regularizer sigma2 --prior zero \
-                    --action-bandwidth 11.43 --seeds "${READING_SEEDS:-100}" --seed-offset 100 \
+                    --action-bandwidth "${READING_RHO_A:-3,11.43}" --seeds "${READING_SEEDS:-100}" --seed-offset 100 \
                     --json /tmp/res/reading_kdpp.jsonl --save-metrics /tmp/res/reading_npz ;;
     # A screen on the choosing seeds 0–9: the thesis reading against the default preset's choices.
     reading_screen) stage reading_screen 280 python3 scripts/reading_study.py --algos kdpp --dofs "${SCREEN_DOFS:-10}" \
