@@ -760,7 +760,7 @@ class Checkpointer:
       if s["shape"] != w["shape"]:
         same_but_rows = (len(s["shape"]) == len(w["shape"]) > axis
                          and [d for i, d in enumerate(s["shape"]) if i != axis] == [d for i, d in enumerate(w["shape"]) if i != axis])
-        if iterations_changed and path.startswith("state.buffer.data") and same_but_rows:
+        if iterations_changed and (path.startswith("state.buffer.data") or path == "state.buffer.valid") and same_but_rows:
           resized.add(path)
         else:
           problems.append(f"{path}: saved shape {s['shape']}, target {w['shape']}")

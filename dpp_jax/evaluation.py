@@ -187,7 +187,8 @@ def make_replay_fits(learner, config: TrainConfig):
   """`replay(buffer, hparams)`: the T fits of one kernel run, replayed on its final sample buffer.
 
   Iteration k of `dpp_jax.train` fits on the buffer's first (k+1)·I·J rows with rows
-  [k·I·J, (k+1)·I·J) as the new batch; the later rows are masked by `Buffer.size`, so the
+  [k·I·J, (k+1)·I·J) as the new batch; the later rows are masked by `Buffer.size` (and the
+  quarantined ones by `Buffer.valid`, kept from the run), so the
   replay repeats the run's fits without the simulation (up to the float rounding of the
   vmapped program). Each iteration's Ψ_k is kept as (α_k, b_k, action weights W_k) on the
   final dictionary, which holds iteration k's as its prefix (the ALD dictionary only
@@ -202,7 +203,7 @@ def make_replay_fits(learner, config: TrainConfig):
   def replay(buf: Buffer, hp: HParams):
     def body(state, k):
       rows = jax.tree.map(lambda x: jax.lax.dynamic_slice_in_dim(x, k * per, per, 0), buf.data)
-      prefix = Buffer(data=buf.data, size=(k + 1) * jnp.int32(per))
+      prefix = Buffer(data=buf.data, size=(k + 1) * jnp.int32(per), valid=buf.valid)
       state, metrics = learner.fit(state, prefix, Transitions(*rows), hp)
       return state, dict(alpha=state.alpha, offset=state.offset, action_weights=state.action_weights,
                          dictionary_size=metrics["dictionary_size"])

@@ -27,7 +27,9 @@ stop, float dtype, the jitted `host_act` and `host_fit`); each stage is a functi
 
 Same as `dpp_jax.train`: the learners, `TrainConfig`, `TrainState` (so checkpoints of
 either loop restore into the other), the buffer, the metrics keys (the learner's fit
-metrics, ``test_reward``, ``success``, ``explore_reward``, ``nan``, ``iteration``) and
+metrics, ``test_reward``, ``success``, ``explore_reward``, ``quarantined``, ``nan``,
+``iteration``), the quarantine of non-finite samples (a NaN observation or reward from
+the env is stored as zeros and left out of every fit, `dpp_jax.buffer`) and
 the PRNG key schedule: with a deterministic environment that matches a JAX one, the two
 loops draw the same actions (tests/test_host.py: MuJoCo C against the JAX reacher).
 
@@ -68,11 +70,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from dpp_jax import operators
-from dpp_jax.buffer import Transitions, buffer_add
+from dpp_jax.buffer import Transitions, buffer_add, newest_rows
 from dpp_jax.env import EnvSpec
 from dpp_jax.hparams import HParams, hparams_violations, validate_hparams
 from dpp_jax.learners.base import Learner
-from dpp_jax.train import TrainConfig, TrainState, exploration_logits, initial_state
+from dpp_jax.train import TrainConfig, TrainState, batch_metrics, exploration_logits, initial_state
 
 Callback = Callable[[int, TrainState, dict], Any]
 
@@ -225,12 +227,14 @@ def host_act(learner: Learner, learner_state, hparams: HParams, obs, key, unifor
 def host_fit(learner: Learner, state: TrainState, hparams: HParams, batch: Transitions, next_key):
   """Steps 2–3 (Alg. 4 lines 4–15) for one iteration's batch, as `dpp_jax.train.learn`:
   buffer append and ``learner.fit``. Returns the state with `next_key` and the iteration
-  count + 1, and the learner's metrics plus ``explore_reward`` (the batch's mean reward)
-  and ``invalid_hparams`` (the same flag as the compiled loop's)."""
+  count + 1, and the learner's metrics plus ``explore_reward`` (the mean reward of the
+  batch's valid rows), ``quarantined`` (its non-finite rows, left out of the fit) — both
+  `dpp_jax.train.batch_metrics` — and ``invalid_hparams`` (the same flag as the compiled
+  loop's)."""
   buffer = buffer_add(state.buffer, batch)
   learner_state, fit_metrics = learner.fit(state.learner_state, buffer, batch, hparams)
   metrics = dict(fit_metrics)
-  metrics["explore_reward"] = jnp.mean(batch.reward)
+  metrics.update(batch_metrics(batch, *newest_rows(buffer, batch.action.shape[0])))
   metrics["invalid_hparams"] = hparams_violations(hparams)
   return TrainState(learner_state, buffer, next_key, state.iteration + 1), metrics
 
@@ -350,9 +354,10 @@ def host_metrics(fit_metrics: dict, test_reward, spec: EnvSpec, iteration: int, 
   """One iteration's metrics as NumPy arrays, the keys of `dpp_jax.train.iteration_metrics`
   (plus ``invalid_hparams``): `host_fit`'s, fetched from the device, then ``test_reward``,
   ``success`` (test reward > ``spec.success_threshold``), ``nan`` (the learner's flag or a
-  non-finite test reward) and ``iteration``. Computed here in NumPy, not by
-  `iteration_metrics`: the test rollout runs on the host after the jitted fit, which has
-  already taken ``explore_reward`` (`HostTrainer.fit` returns it)."""
+  non-finite test reward; a quarantined sample alone does not raise it) and ``iteration``.
+  Computed here in NumPy, not by `iteration_metrics`: the test rollout runs on the host
+  after the jitted fit, which has already taken ``explore_reward`` and ``quarantined``
+  (`HostTrainer.fit` returns them)."""
   metrics = {name: np.asarray(value) for name, value in jax.device_get(fit_metrics).items()}
   metrics["test_reward"] = np.asarray(test_reward, dtype)
   metrics["success"] = np.asarray(test_reward > spec.success_threshold)

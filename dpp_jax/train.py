@@ -24,6 +24,13 @@ vmapped sweep stays one program):
     `TrainState.best` (saved by the checkpoints); metrics ``best_test_reward``,
     ``best_success`` and ``best_iteration``. Learning itself is unchanged.
 
+Non-finite samples (a NaN or Inf in an observation or reward of step 1) are quarantined by
+the buffer (`dpp_jax.buffer`): stored as zeros, excluded from this and every later fit,
+and counted in the metric ``quarantined`` (rows of this iteration's batch left out;
+``explore_reward`` is the mean over the others). They do not raise the ``nan`` flag, so
+one bad step no longer ends a run's learning: ``nan`` means a fit went non-finite anyway
+(the learner kept its last finite weights) or the greedy test reward is not finite.
+
 For progress reporting and checkpointing, `make_trainer` exposes the same loop as
 `init` + `run(state, hparams, num_iterations)` chunks: running chunks back to back
 gives exactly the arrays of one `train` call.
@@ -40,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dpp_jax import operators
-from dpp_jax.buffer import Buffer, Transitions, buffer_add, buffer_init
+from dpp_jax.buffer import Buffer, Transitions, buffer_add, buffer_init, masked_mean, newest_rows, quarantine
 from dpp_jax.env import Env
 from dpp_jax.hparams import HParams, check_positive_int, hparams_violations, validate_hparams
 from dpp_jax.learners.base import Learner, policy_snapshot
@@ -193,13 +200,31 @@ def initial_state(learner: Learner, key, hparams: HParams, buffer_capacity: int,
   )
 
 
-def iteration_metrics(fit_metrics: dict, test_reward, batch: Transitions, spec, iteration) -> dict:
-  """The learner's metrics plus the loop's: test reward, success, exploration reward,
-  the NaN flag (the learner's or a non-finite test reward) and the iteration index."""
+def batch_metrics(batch: Transitions, rows: Transitions, valid) -> dict:
+  """The loop's metrics of the iteration's batch: ``explore_reward``, the mean reward over
+  its valid rows (NaN when every row was quarantined), and ``quarantined``, int32 [] the
+  number of rows left out. `rows` and `valid` [N] are the batch as the buffer holds it
+  (`buffer.newest_rows`: quarantined rows zeroed). With no row quarantined the mean is
+  ``jnp.mean(batch.reward)`` itself, the code's value before the quarantine bit for bit
+  (a mean over the buffer's rows sums in another order). Shared with the host loop
+  (`dpp_jax.host.host_fit`)."""
+  explore = jnp.where(jnp.all(valid), jnp.mean(batch.reward), masked_mean(rows.reward, valid))
+  return {"explore_reward": explore, "quarantined": jnp.sum(~valid, dtype=jnp.int32)}
+
+
+def iteration_metrics(fit_metrics: dict, test_reward, batch: Transitions, spec, iteration, rows=None,
+                      valid=None) -> dict:
+  """The learner's metrics plus the loop's: test reward, success, the batch's metrics
+  (`batch_metrics`: exploration reward and ``quarantined``, from `rows` and `valid` of
+  `buffer.newest_rows`; default: the batch with its non-finite rows quarantined), the NaN
+  flag (the learner's or a non-finite test reward; a quarantined sample alone does not
+  raise it) and the iteration index."""
   metrics = dict(fit_metrics)
   metrics["test_reward"] = test_reward
   metrics["success"] = test_reward > spec.success_threshold
-  metrics["explore_reward"] = jnp.mean(batch.reward)
+  if rows is None:
+    rows, valid = quarantine(batch)
+  metrics.update(batch_metrics(batch, rows, valid))
   metrics["nan"] = jnp.logical_or(metrics.get("nan", False), ~jnp.isfinite(test_reward))
   metrics["iteration"] = iteration
   return metrics
@@ -303,7 +328,8 @@ def learn(loop: Loop, hparams: HParams, state: TrainState):
   buffer = loop.add_to_buffer(state.buffer, batch)
   learner_state, fit_metrics = learner.fit(state.learner_state, buffer, batch, hparams)
   test_reward = loop.evaluate(loop, learner_state, hparams, key_test)
-  metrics = iteration_metrics(fit_metrics, test_reward, batch, spec, state.iteration)
+  rows, valid = newest_rows(buffer, batch.action.shape[0])  # the batch as the buffer holds it
+  metrics = iteration_metrics(fit_metrics, test_reward, batch, spec, state.iteration, rows, valid)
   # Traced hyperparameters cannot be checked before the call; the mask flags them in the
   # metrics (`hparams.raise_for_violations`; `train_with_checkpoints` raises on it).
   metrics["invalid_hparams"] = hparams_violations(hparams)

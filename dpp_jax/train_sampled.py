@@ -13,7 +13,8 @@ al. (2012) ran it, with a generative model instead of rollouts. One iteration k:
   4. the greedy test rollout of `dpp_jax.train` (`greedy_test`, J = ``steps`` steps from
      `env.reset`) gives ``test_reward`` and ``success``.
 The metrics have the keys of `dpp_jax.train`: the learner's fit metrics, ``test_reward``,
-``success``, ``explore_reward`` (the mean sampled reward), ``nan``, ``iteration``.
+``success``, ``explore_reward`` (the mean sampled reward), ``quarantined`` (non-finite
+samples left out of the fits, `dpp_jax.buffer`), ``nan``, ``iteration``.
 The K iterations are a `lax.scan`; `jax.vmap(train)` sweeps seeds and hyperparameters.
 
 Conventions: ``state_sampler(params, key) -> env_state`` draws ONE state (pure, jittable;
@@ -29,7 +30,7 @@ from typing import Any, Callable, Literal
 import jax
 import jax.numpy as jnp
 
-from dpp_jax.buffer import Buffer, Transitions, buffer_add
+from dpp_jax.buffer import Buffer, Transitions, buffer_add, buffer_replace
 from dpp_jax.env import Env
 from dpp_jax.hparams import HParams, check_positive_int
 from dpp_jax.learners.base import Learner
@@ -89,9 +90,10 @@ def sample_transitions(env: Env, params, learner: Learner, config: SampledConfig
 
 
 def replace_buffer(buffer: Buffer, batch: Transitions) -> Buffer:
-  """Alg. 3 without reuse: the buffer holds the iteration's samples only."""
+  """Alg. 3 without reuse: the buffer holds the iteration's samples only (non-finite ones
+  quarantined, `buffer.buffer_replace`)."""
   del buffer
-  return Buffer(data=batch, size=jnp.int32(batch.action.shape[0]))
+  return buffer_replace(batch)
 
 
 def make_sampled_trainer(env: Env, learner: Learner, config: SampledConfig, state_sampler: StateSampler,

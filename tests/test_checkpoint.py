@@ -212,7 +212,9 @@ def test_save_refuses_nonfinite_weights_and_bad_arguments(saved, tmp_path):
 
 
 class NaNLineWorld(LineWorld):
-  """A NaN reward once the point passes x > 0 (first seen at iteration 2 with seed 0)."""
+  """A NaN reward once the point passes x > 0. Exploration samples with it are quarantined
+  (dpp_jax/buffer.py: they raise no flag); the flag rises once a greedy test rollout ends
+  at x > 0, its test reward NaN (first at iteration 2 with seed 0)."""
 
   def step(self, params, state, action):
     state, r = super().step(params, state, action)

@@ -84,11 +84,18 @@ class NaNLineWorld(LineWorld):
     return state, jnp.where(state.x > 0.0, jnp.nan, r)
 
 
-def test_nan_is_flagged_and_not_propagated_into_the_state():
+def test_nan_samples_are_quarantined_and_a_nan_test_reward_is_flagged():
+  """Exploration samples with a NaN reward are quarantined (dpp_jax/buffer.py): counted,
+  stored as zeros, left out of the fits, no flag; the state stays finite. A greedy test
+  that ends at x > 0 has a NaN test reward, which the flag still reports."""
   env = NaNLineWorld()
   train = make_train(env, kdpp(env.spec, capacity=64, prior="zero"), CFG)
   state, m = jax.jit(train)(jax.random.PRNGKey(0), HP.as_arrays())
-  assert np.asarray(m["nan"]).any()
+  quarantined, nan = np.asarray(m["quarantined"]), np.asarray(m["nan"])
+  assert quarantined.any()
+  assert int((~np.asarray(state.buffer.valid)[: int(state.buffer.size)]).sum()) == quarantined.sum()
+  assert np.all(np.isfinite(np.asarray(state.buffer.data.reward)))
+  np.testing.assert_array_equal(nan, ~np.isfinite(np.asarray(m["test_reward"])))  # the test reward alone raises it
   assert np.all(np.isfinite(np.asarray(state.learner_state.alpha)))
   assert np.all(np.isfinite(np.asarray(state.learner_state.offset)))
 

@@ -10,7 +10,12 @@ A learner is built for one environment spec and one static configuration:
 `fit` sees the whole sample-reuse buffer (all iterations so far, this one included)
 and the iteration's new batch separately, because the kernel learners grow their
 dictionary from the new samples only (§5.1.3) and report the Bellman error over them
-(eq. 5.10). `metrics` is a dict of scalars with the same keys every iteration.
+(eq. 5.10). `metrics` is a dict of scalars with the same keys every iteration. The batch
+is the buffer's newest rows (the loops append it just before the fit), and the library's
+learners read its values from there (`buffer.newest_rows`): a non-finite sample is
+quarantined by the buffer (stored as zeros, `Buffer.valid` False), and every learner
+leaves such rows out of every fit through `buffer.buffer_valid_mask` and out of the
+batch's uses through the mask `newest_rows` returns (`dpp_jax.buffer`).
 
 `snapshot(state)` returns what `preferences` needs of a state and nothing more (the
 kernel learners drop their C × C Gram and factor); the loop keeps the snapshot of the

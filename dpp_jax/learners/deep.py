@@ -15,13 +15,14 @@ optax optimiser on the same squared error, warm-started from θ_k:
 `deep_fqi` is the "no KL term" cell of Table 5.1 for networks: fitted Q-iteration with the
 greedy target y_n = r_n + γ max_a Q_k(s'_n, a), otherwise the same code.
 
-One iteration (`fit`), given the sample-reuse buffer (N = `buffer.size` filled rows) and
-the iteration's new batch:
+One iteration (`fit`), given the sample-reuse buffer (N = `buffer.size` filled rows, of
+which the quarantined ones, non-finite samples stored as zeros by `dpp_jax.buffer`, are
+left out of everything below) and the iteration's new batch:
   1. targets y [N] of the frozen previous iterate (`targets`, over the filled rows only);
   2. target statistics (μ, σ) and, with ``target_norm="iteration"``, the output layer
      rescaled so that the network's output in the new units is still Ψ_k (`rescale_output`);
   3. `DeepConfig.steps` optimiser steps (`sgd_step`, a `lax.scan`) on minibatches drawn
-     uniformly from the filled rows, each step scaled by −`hparams.learning_rate`;
+     uniformly from the valid rows, each step scaled by −`hparams.learning_rate`;
      a step that makes any parameter non-finite is dropped (last good parameters and
      optimiser state kept) and raises the ``nan`` flag;
   4. metrics (same keys every iteration): the Bellman error of eq. 5.10, the target
@@ -69,7 +70,7 @@ import numpy as np
 import optax
 
 from dpp_jax import operators
-from dpp_jax.buffer import Buffer, Transitions
+from dpp_jax.buffer import Buffer, Transitions, buffer_valid_mask, filled_mask, masked_mean, newest_rows, valid_mean
 from dpp_jax.env import EnvSpec
 from dpp_jax.hparams import HParams, check_positive_int
 from dpp_jax.learners.base import Learner
@@ -276,8 +277,10 @@ def rescale_output(params, old_mean, old_scale, new_mean, new_scale):
   return list(params[:-1]) + [(w * ratio, (old_scale * b + old_mean - new_mean) / new_scale)]
 
 
-def loss(params, x, action, z, weight, *, config: DeepConfig, net: Network):
-  """The regression loss of one minibatch, Σ_n w_n ℓ(f_θ(x_n)[a_n], z_n) / Σ_n w_n.
+def loss(params, x, action, z, weight, filled=None, *, config: DeepConfig, net: Network):
+  """The regression loss of one minibatch, Σ_n w_n ℓ(f_θ(x_n)[a_n], z_n) / Σ_n w_n
+  (`filled`: for a full batch, the weights of the filled rows, quarantined ones included;
+  it only sets how the quotient is rounded, `buffer.valid_mean`).
 
   Args:
     params: θ.
@@ -295,7 +298,9 @@ def loss(params, x, action, z, weight, *, config: DeepConfig, net: Network):
     per_row = optax.huber_loss(pred, z, delta=config.huber_delta)
   else:
     per_row = 0.5 * (pred - z) ** 2
-  return jnp.sum(weight * per_row) / jnp.maximum(jnp.sum(weight), 1.0)
+  if filled is None:
+    return jnp.sum(weight * per_row) / jnp.maximum(jnp.sum(weight), 1.0)
+  return valid_mean(jnp.sum(weight * per_row), jnp.sum(weight), jnp.sum(filled))
 
 
 def _all_finite(tree):
@@ -309,19 +314,23 @@ def sgd_step(carry, key, data, *, lr, config: DeepConfig, net: Network, optimize
   Args:
     carry: (params, opt_state, any_dropped).
     key: PRNG key of this step's draw.
-    data: (x [R, d_s], action [R], z [R], valid [R] float mask, size []) over the buffer.
+    data: (x [R, d_s], action [R], z [R], valid [R] float mask, filled [R] float mask of
+      the filled rows, rows [R] int32, count []) over the buffer: ``rows[:count]`` are the
+      indices of the valid rows (filled and not quarantined), in order, so a minibatch
+      draws among them only (with every filled row valid, ``rows[u] = u``: the draws of a
+      plain uniform index).
     lr: the learning rate (traced: `hparams.learning_rate`).
 
   Returns:
     (new carry, the minibatch loss before the step).
   """
   params, opt_state, dropped = carry
-  x, action, z, valid, size = data
+  x, action, z, valid, filled, valid_rows, count = data
   rows = valid.shape[0]
-  if config.batch_size >= rows:  # full batch: the exact gradient over the filled rows
-    batch = (x, action, z, valid)
+  if config.batch_size >= rows:  # full batch: the exact gradient over the valid rows
+    batch = (x, action, z, valid, filled)
   else:
-    idx = jax.random.randint(key, (config.batch_size,), 0, jnp.maximum(size, 1))
+    idx = valid_rows[jax.random.randint(key, (config.batch_size,), 0, jnp.maximum(count, 1))]
     batch = (x[idx], action[idx], z[idx], valid[idx])
   value, grads = jax.value_and_grad(loss)(params, *batch, config=config, net=net)
   # optax mixes Python floats with int32 step counts (Adam's bias correction, β**count),
@@ -361,7 +370,8 @@ def fit(state: DeepState, buffer: Buffer, batch: Transitions, hparams: HParams, 
     return targets(psi_k(rows.obs), rows.action, rows.reward, psi_k(rows.next_obs), hparams, config.target)
 
   y = _rows_map(rows_target, buffer, chunk, dtype)
-  valid = (jnp.arange(buffer.capacity, dtype=jnp.int32) < buffer.size).astype(dtype)
+  valid_mask = buffer_valid_mask(buffer)  # filled and not quarantined
+  valid, filled = valid_mask.astype(dtype), filled_mask(buffer).astype(dtype)
   count = jnp.maximum(jnp.sum(valid), 1.0)
   y_mean = jnp.sum(valid * y) / count
   y_std = jnp.sqrt(jnp.maximum(jnp.sum(valid * (y - y_mean) ** 2) / count, 0.0))
@@ -377,22 +387,27 @@ def fit(state: DeepState, buffer: Buffer, batch: Transitions, hparams: HParams, 
   z = (y - new_mean) / new_scale
   if config.target_clip > 0:
     z = jnp.clip(z, -config.target_clip, config.target_clip)
-  z = z * valid  # rows past `size` are never drawn; keep them finite for the full batch
+  z = z * valid  # invalid rows are never drawn; keep them finite for the full batch
 
-  # 3. `steps` optimiser steps on minibatches of the filled rows.
-  data = (scaled_obs(buffer.data.obs, spec), buffer.data.action, z, valid, buffer.size)
+  # 3. `steps` optimiser steps on minibatches of the valid rows.
+  valid_rows = jnp.nonzero(valid_mask, size=buffer.capacity, fill_value=0)[0].astype(jnp.int32)
+  count_rows = jnp.sum(valid_mask, dtype=jnp.int32)
+  data = (scaled_obs(buffer.data.obs, spec), buffer.data.action, z, valid, filled, valid_rows, count_rows)
   step = functools.partial(sgd_step, data=data, lr=hparams.learning_rate, config=config, net=net, optimizer=optimizer)
   keys = jax.random.split(jax.random.fold_in(state.key, state.steps), config.steps)
   (params, opt_state, dropped), losses = jax.lax.scan(step, (params, state.opt_state, jnp.asarray(False)), keys)
   new_state = DeepState(params, opt_state, new_mean, new_scale, state.steps + jnp.int32(config.steps), state.key)
 
-  # 4. metrics: Bellman error (eq. 5.10) over the new samples, target and gap diagnostics.
+  # 4. metrics: Bellman error (eq. 5.10) over the new samples, target and gap diagnostics
+  # (the batch's quarantined rows left out).
+  batch, batch_valid = newest_rows(buffer, batch.action.shape[0])
   psi_new = functools.partial(all_preferences, params, new_mean, new_scale, spec=spec, net=net)
   f_new = psi_new(batch.obs)  # [B, A]
   v_new = state_value(f_new, hparams.eta, config.target)
   v_old_next = state_value(psi_k(batch.next_obs), hparams.eta, config.target)
-  bellman = jnp.mean(jax.vmap(operators.bellman_error, in_axes=(0, 0, None, 0))(v_new, batch.reward, hparams.gamma,
-                                                                                   v_old_next))
+  bellman = masked_mean(jax.vmap(operators.bellman_error, in_axes=(0, 0, None, 0))(v_new, batch.reward,
+                                                                                      hparams.gamma, v_old_next),
+                        batch_valid)
   gap = jnp.max(f_new, axis=1) - jnp.min(f_new, axis=1)
 
   def rows_prediction(rows: Transitions):
@@ -404,8 +419,8 @@ def fit(state: DeepState, buffer: Buffer, batch: Transitions, hparams: HParams, 
     "bellman_error": bellman,
     "target_mean": y_mean,
     "target_std": y_std,
-    "action_gap": jnp.mean(gap),
-    "action_gap_max": jnp.max(gap),
+    "action_gap": masked_mean(gap, batch_valid),
+    "action_gap_max": jnp.max(jnp.where(batch_valid, gap, -jnp.inf)),
     "fit_rmse": jnp.sqrt(jnp.sum(residual**2) / count),
     "loss": jnp.mean(losses[-tail:]),
     "grad_steps": new_state.steps,

@@ -44,6 +44,10 @@ stacks them [N, C]; λ = σ²·N and P = I (``ridge="feature"``) or K_DD (``"sor
      is its Newton step). With β = 1 KLSPE is fitted Q-iteration (a ridge fit to the TD
      targets); β < 1 damps it.
 
+Quarantined samples (non-finite ones, stored as zeros and masked by `dpp_jax.buffer`) take
+no part in any of this: they weigh 0 in every sum over the reused samples (N counts the
+others), are never dictionary candidates, and are left out of the metrics.
+
 The Bellman error (eq. 5.10) is reported as ``bellman_error``, the mean over the
 iteration's new samples of |V_{k+1}(s) − (r + γ V_k(s'))|, with V = L_ηΨ (eq. 3.11) for
 "dpp" and V = max_a Q for "greedy" (eq. 5.10 defines V as "translated from the action
@@ -81,7 +85,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dpp_jax import kernels, operators
-from dpp_jax.buffer import Buffer, Transitions
+from dpp_jax.buffer import Buffer, Transitions, buffer_valid_mask, masked_mean, newest_rows, valid_mean
 from dpp_jax.dictionary import KernelDictionary, dictionary_center, dictionary_init, dictionary_insert
 from dpp_jax.env import EnvSpec
 from dpp_jax.hparams import HParams, check_positive_int
@@ -183,7 +187,8 @@ class _Sums(NamedTuple):
   y_sum: jax.Array  # [] Σ y
   y_sq: jax.Array  # [] Σ y²
   y_min: jax.Array  # [] min y
-  count: jax.Array  # [] N
+  count: jax.Array  # [] N (valid rows)
+  filled: jax.Array  # [] filled rows, quarantined ones included (`buffer.valid_mean`)
 
 
 def make_config(config: KernelConfig | None, overrides: dict) -> KernelConfig:
@@ -334,16 +339,19 @@ def preferences(ks: KernelSpec, state: KernelState, hparams: HParams, obs):
   return all_preferences(ks, state, obs[None], rho_s)[0]
 
 
-def grow(ks: KernelSpec, state: KernelState, batch: Transitions, hp: HParams):
+def grow(ks: KernelSpec, state: KernelState, batch: Transitions, hp: HParams, valid=None):
   """Step 1: the dictionary grown by ALD (§5.1.3, eq. 5.8) from the new samples
   x* = [s*/obs_scale, enc(a*)]. New entries start with α = 0 (§5.1.4), so f_k is unchanged.
+  Only the rows where `valid` [B] is True are candidates (default: all): a quarantined
+  sample (`dpp_jax.buffer`) never enters the dictionary.
 
   Returns:
     (the state on the grown dictionary, k_a [C, A] on it, the number of entries added).
   """
   rho_s, rho_a = bandwidths(ks, hp)
   candidates = jnp.concatenate([scaled_states(ks, batch.obs), action_table(ks)[batch.action]], axis=1)
-  dictionary, num_added = dictionary_insert(state.dictionary, candidates, jnp.ones(batch.action.shape, bool), hp.tol,
+  valid = jnp.ones(batch.action.shape, bool) if valid is None else valid
+  dictionary, num_added = dictionary_insert(state.dictionary, candidates, valid, hp.tol,
                                             jnp.concatenate([rho_s, rho_a]))
   k_a = action_kernel(ks, dictionary, rho_a)
   grown = state._replace(dictionary=dictionary, action_weights=state.alpha[:, None] * k_a)
@@ -362,12 +370,13 @@ def _empty_sums(ks: KernelSpec) -> _Sums:
   c, scalar = ks.capacity, jnp.zeros((), _dtype())
   return _Sums(gram=zeros((c, c), not ks.incremental), cross=zeros((c, c), ks.lstd),
                phi_y=zeros((c,), not ks.lstd), phi_r=zeros((c,), ks.lstd), phi_sum=zeros((c,), not ks.incremental),
-               y_sum=scalar, y_sq=scalar, y_min=jnp.full((), jnp.inf, _dtype()), count=scalar)
+               y_sum=scalar, y_sq=scalar, y_min=jnp.full((), jnp.inf, _dtype()), count=scalar, filled=scalar)
 
 
 def accumulate_chunk(ks: KernelSpec, grown: KernelState, k_a, rows: Transitions, valid, rho_s, hp: HParams,
-                     sums: _Sums) -> _Sums:
-  """The sums of steps 2–3 over one chunk of reused samples (`valid` [B] 0/1 weights):
+                     sums: _Sums, filled=None) -> _Sums:
+  """The sums of steps 2–3 over one chunk of reused samples (`valid` [B] 0/1 weights;
+  `filled` [B] those of the filled rows, quarantined ones included, default `valid`):
   the targets y of the previous iterate, Φᵀy (regression) or Φᵀr and ΦᵀΦ'_π (LSTD-Q),
   ΦᵀΦ and Φᵀ1 when the Gram is recomputed, and the statistics of y."""
   dictionary = grown.dictionary
@@ -390,18 +399,21 @@ def accumulate_chunk(ks: KernelSpec, grown: KernelState, k_a, rows: Transitions,
   y_valid = jnp.where(valid > 0, y, 0.0)  # statistics over valid targets only
   return sums._replace(y_sum=sums.y_sum + jnp.sum(y_valid), y_sq=sums.y_sq + jnp.sum(y_valid**2),
                        y_min=jnp.minimum(sums.y_min, jnp.min(jnp.where(valid > 0, y, jnp.inf))),
-                       count=sums.count + jnp.sum(valid))
+                       count=sums.count + jnp.sum(valid),
+                       filled=sums.filled + jnp.sum(valid if filled is None else filled))
 
 
 def accumulate(ks: KernelSpec, grown: KernelState, k_a, buffer: Buffer, chunk: int, hp: HParams) -> _Sums:
   """`accumulate_chunk` over the buffer in chunks of one iteration's size (only the
-  filled chunks run: a dynamic trip count)."""
+  filled chunks run: a dynamic trip count); rows weigh `buffer_valid_mask` (filled and
+  not quarantined)."""
   rho_s, _ = bandwidths(ks, hp)
+  mask = buffer_valid_mask(buffer).astype(_dtype())
 
   def body(i, sums):
-    row_index = i * chunk + jnp.arange(chunk, dtype=jnp.int32)
-    valid = (row_index < buffer.size).astype(_dtype())
-    return accumulate_chunk(ks, grown, k_a, buffer_rows(buffer, i, chunk), valid, rho_s, hp, sums)
+    valid = jax.lax.dynamic_slice_in_dim(mask, i * chunk, chunk, 0)
+    filled = ((i * chunk + jnp.arange(chunk, dtype=jnp.int32)) < buffer.size).astype(_dtype())
+    return accumulate_chunk(ks, grown, k_a, buffer_rows(buffer, i, chunk), valid, rho_s, hp, sums, filled)
 
   return jax.lax.fori_loop(0, (buffer.size + chunk - 1) // chunk, body, _empty_sums(ks))
 
@@ -414,12 +426,14 @@ def features(ks: KernelSpec, dictionary: KernelDictionary, k_a, obs, action, rho
 def new_columns(ks: KernelSpec, dictionary: KernelDictionary, k_a, buffer: Buffer, old_rows, old_size, new_size,
                 width: int, chunk: int, rho_s):
   """Σ over the earlier iterations' samples of φ_n φ_n[new]ᵀ and φ_n[new]: the Gram's new
-  columns, in windows of `width` new slots (outer loop) × chunks of rows (inner loop).
+  columns, in windows of `width` new slots (outer loop) × chunks of rows (inner loop);
+  quarantined rows (`buffer_valid_mask`) weigh 0.
 
   Returns:
     ([C, C] with the new columns filled, [C] Σ φ_n on the new slots).
   """
   c = ks.capacity
+  mask = buffer_valid_mask(buffer)
 
   def window(w, acc):
     cols, sums = acc
@@ -430,7 +444,9 @@ def new_columns(ks: KernelSpec, dictionary: KernelDictionary, k_a, buffer: Buffe
     def rows_block(i, block_acc):
       block, block_sum = block_acc
       rows = buffer_rows(buffer, i, chunk)
-      old = ((i * chunk + jnp.arange(chunk, dtype=jnp.int32)) < old_rows).astype(_dtype())
+      old = ((i * chunk + jnp.arange(chunk, dtype=jnp.int32)) < old_rows) & jax.lax.dynamic_slice_in_dim(
+        mask, i * chunk, chunk, 0)
+      old = old.astype(_dtype())
       phi = features(ks, dictionary, k_a, rows.obs, rows.action, rho_s) * old[:, None]
       sub = phi[:, idx] * in_range[None, :]  # [B, W]
       return block + jnp.matmul(phi.T, sub, precision=HIGHEST), block_sum + jnp.sum(sub, axis=0)
@@ -444,12 +460,14 @@ def new_columns(ks: KernelSpec, dictionary: KernelDictionary, k_a, buffer: Buffe
 
 
 def incremental_gram(ks: KernelSpec, state: KernelState, grown: KernelState, k_a, buffer: Buffer,
-                     batch: Transitions, hp: HParams):
+                     batch: Transitions, hp: HParams, valid=None):
   """ΦᵀΦ and Φᵀ1 over all reused samples from the previous iteration's, exactly.
 
   A kernel value between two fixed points never changes: old samples × old slots are
   kept, the new columns (old samples × new slots, `new_columns`) are mirrored into the new
-  rows, and the new samples are added against every slot. O(B·C² + N·C·n_new).
+  rows, and the new samples are added against every slot. O(B·C² + N·C·n_new). The new
+  samples where `valid` [B] is False (quarantined; their values must be finite, e.g. the
+  zeros the buffer stores, `buffer.newest_rows`) add nothing.
   """
   rho_s, _ = bandwidths(ks, hp)
   dictionary = grown.dictionary
@@ -462,6 +480,8 @@ def incremental_gram(ks: KernelSpec, state: KernelState, grown: KernelState, k_a
   gram = state.gram + cols
   gram = jnp.where(is_new[:, None], gram.T, gram)
   phi_batch = features(ks, dictionary, k_a, batch.obs, batch.action, rho_s)
+  if valid is not None:
+    phi_batch = phi_batch * valid.astype(_dtype())[:, None]
   gram = gram + jnp.matmul(phi_batch.T, phi_batch, precision=HIGHEST)
   return gram, state.feature_sum + col_sums + jnp.sum(phi_batch, axis=0)
 
@@ -471,7 +491,7 @@ def prior(ks: KernelSpec, sums: _Sums):
   if ks.config.prior == "zero":
     return jnp.zeros((), _dtype())
   if ks.config.prior == "mean":
-    return sums.y_sum / jnp.maximum(sums.count, 1.0)
+    return valid_mean(sums.y_sum, sums.count, sums.filled)
   return sums.y_min
 
 
@@ -507,22 +527,30 @@ def update(ks: KernelSpec, state: KernelState, alpha, offset, hp: HParams):
   return alpha, offset
 
 
-def bellman_error(ks: KernelSpec, new_state: KernelState, grown: KernelState, batch: Transitions, hp: HParams):
-  """Eq. 5.10 over the iteration's new samples: mean |V_{k+1}(s) − (r + γV_k(s'))|."""
+def bellman_error(ks: KernelSpec, new_state: KernelState, grown: KernelState, batch: Transitions, hp: HParams,
+                  valid=None):
+  """Eq. 5.10 over the iteration's new samples: mean |V_{k+1}(s) − (r + γV_k(s'))|, over
+  the rows where `valid` [B] is True (default: all; NaN if none is)."""
   rho_s, _ = bandwidths(ks, hp)
   v_new = value(ks, all_preferences(ks, new_state, batch.obs, rho_s), hp.eta)
   v_old_next = value(ks, all_preferences(ks, grown, batch.next_obs, rho_s), hp.eta)
-  return jnp.mean(jax.vmap(operators.bellman_error, in_axes=(0, 0, None, 0))(v_new, batch.reward, hp.gamma,
-                                                                              v_old_next))
+  errors = jax.vmap(operators.bellman_error, in_axes=(0, 0, None, 0))(v_new, batch.reward, hp.gamma, v_old_next)
+  return jnp.mean(errors) if valid is None else masked_mean(errors, valid)
 
 
 def fit(ks: KernelSpec, state: KernelState, buffer: Buffer, batch: Transitions, hparams: HParams):
-  """One iteration k of the module docstring: grow, targets, solve, update, metrics."""
-  grown, k_a, num_added = grow(ks, state, batch, hparams)
+  """One iteration k of the module docstring: grow, targets, solve, update, metrics.
+
+  The new batch is read as the buffer holds it (`buffer.newest_rows`). Quarantined
+  samples (`dpp_jax.buffer`) are skipped everywhere: the buffer's rows weigh 0
+  (`buffer_valid_mask`), and the batch's are never a dictionary candidate, add no row to
+  the incremental Gram and are left out of the Bellman error."""
+  batch, valid = newest_rows(buffer, batch.action.shape[0])
+  grown, k_a, num_added = grow(ks, state, batch, hparams, valid)
   dictionary = grown.dictionary
   sums = accumulate(ks, grown, k_a, buffer, batch.action.shape[0], hparams)
   if ks.incremental:
-    gram, phi_sum = incremental_gram(ks, state, grown, k_a, buffer, batch, hparams)
+    gram, phi_sum = incremental_gram(ks, state, grown, k_a, buffer, batch, hparams, valid)
   else:
     gram, phi_sum = sums.gram, sums.phi_sum
   offset = prior(ks, sums)
@@ -533,13 +561,13 @@ def fit(ks: KernelSpec, state: KernelState, buffer: Buffer, batch: Transitions, 
   alpha = jnp.where(finite, alpha, state.alpha)
   offset = jnp.where(finite, offset, state.offset)
   new_state = KernelState(dictionary, alpha, offset, alpha[:, None] * k_a, gram, phi_sum)
-  y_mean = sums.y_sum / jnp.maximum(sums.count, 1.0)
+  y_mean = valid_mean(sums.y_sum, sums.count, sums.filled)
   metrics = {
     "dictionary_size": dictionary.size,
     "dictionary_full": dictionary.full,
     "dictionary_added": num_added,
-    "bellman_error": bellman_error(ks, new_state, grown, batch, hparams),
-    "target_std": jnp.sqrt(jnp.maximum(sums.y_sq / jnp.maximum(sums.count, 1.0) - y_mean**2, 0.0)),
+    "bellman_error": bellman_error(ks, new_state, grown, batch, hparams, valid),
+    "target_std": jnp.sqrt(jnp.maximum(valid_mean(sums.y_sq, sums.count, sums.filled) - y_mean**2, 0.0)),
     "solve_jitter": solution.jitter,
     "nan": ~finite,
   }

@@ -25,7 +25,9 @@ Conventions:
     the scale of σ), for all three rules, as in `dpp_jax.solvers`.
   - θ_0 = 0 (Alg. 3/4 line 1 leaves the initial weights open; §3.3 used random ones).
     The dual forms need it: every θ_k then lies in the span of the sampled features.
-  - Buffer rows beyond ``buffer.size`` carry weight w_n = 0 and never enter a result.
+  - Buffer rows beyond ``buffer.size``, and quarantined rows (a non-finite sample, stored
+    as zeros: `dpp_jax.buffer`), carry weight w_n = 0 and never enter a result; N counts
+    the others. The new batch's quarantined rows are left out of the Bellman error.
   - Greedy actions (LSPI's π, LSPE's max) are `operators.greedy_action` (ties → lowest index).
 
 Two exact solver forms (``LinearConfig.solver``):
@@ -66,7 +68,7 @@ import jax
 import jax.numpy as jnp
 
 from dpp_jax import features, operators
-from dpp_jax.buffer import Buffer, Transitions
+from dpp_jax.buffer import Buffer, Transitions, buffer_valid_mask, filled_mask, masked_mean, newest_rows, valid_mean
 from dpp_jax.env import EnvSpec
 from dpp_jax.features import RBFGrid
 from dpp_jax.hparams import HParams, check_positive_int
@@ -122,16 +124,19 @@ def state_values(rule: Rule, psi, eta):
   return jnp.max(psi, axis=1)
 
 
-def mean_bellman_error(rule: Rule, psi_new_tm1, r_t, psi_old_t, hparams: HParams):
-  """Mean over a batch of |V_{k+1}(s) − (r + γV_k(s'))| (eq. 5.10)."""
+def mean_bellman_error(rule: Rule, psi_new_tm1, r_t, psi_old_t, hparams: HParams, valid=None):
+  """Mean over a batch of |V_{k+1}(s) − (r + γV_k(s'))| (eq. 5.10), over the rows where
+  `valid` [B] is True (default: all; NaN if none is)."""
   v_new = state_values(rule, psi_new_tm1, hparams.eta)
   v_old = state_values(rule, psi_old_t, hparams.eta)
-  return jnp.mean(jax.vmap(operators.bellman_error, in_axes=(0, 0, None, 0))(v_new, r_t, hparams.gamma, v_old))
+  errors = jax.vmap(operators.bellman_error, in_axes=(0, 0, None, 0))(v_new, r_t, hparams.gamma, v_old)
+  return jnp.mean(errors) if valid is None else masked_mean(errors, valid)
 
 
 def valid_weights(buffer: Buffer, dtype) -> jax.Array:
-  """[capacity] w_n = 1 on rows that hold samples, else 0 (int32 row index: x64-safe)."""
-  return (jnp.arange(buffer.capacity, dtype=jnp.int32) < buffer.size).astype(dtype)
+  """[capacity] w_n = 1 on rows that hold samples and are not quarantined
+  (`buffer.buffer_valid_mask`), else 0."""
+  return buffer_valid_mask(buffer).astype(dtype)
 
 
 def map_rows(fn, rows, batch_size=None):
@@ -142,9 +147,12 @@ def map_rows(fn, rows, batch_size=None):
   return jax.lax.map(fn, rows, batch_size=batch_size)
 
 
-def rms(x, w):
-  """sqrt(Σ w x² / Σ w)."""
-  return jnp.sqrt(jnp.sum(w * x**2) / jnp.maximum(jnp.sum(w), 1.0))
+def rms(x, w, filled=None):
+  """sqrt(Σ w x² / Σ w); `filled` (the weights of the filled rows, quarantined ones
+  included) only sets how the quotient is rounded (`buffer.valid_mean`)."""
+  if filled is None:
+    return jnp.sqrt(jnp.sum(w * x**2) / jnp.maximum(jnp.sum(w), 1.0))
+  return jnp.sqrt(valid_mean(jnp.sum(w * x**2), jnp.sum(w), jnp.sum(filled)))
 
 
 # Configuration and state ----------------------------------------------------------------
@@ -436,14 +444,15 @@ def fit_residual(ls: LinearSpec, new_state, buffer: Buffer, chunk: int, psi_t, q
   else:
     q_next = at_action(all_preferences(ls, new_state, data.next_obs, chunk), quantity)
     target = data.reward + hp.gamma * q_next
-  return rms(jnp.where(w > 0, fitted - target, 0.0), w)
+  return rms(jnp.where(w > 0, fitted - target, 0.0), w, filled_mask(buffer).astype(w.dtype))
 
 
-def bellman_error(ls: LinearSpec, new_state, state, batch: Transitions, hp: HParams):
+def bellman_error(ls: LinearSpec, new_state, state, batch: Transitions, hp: HParams, valid=None):
   """Eq. 5.10 over the iteration's new samples: mean |V_{k+1}(s) − (r + γV_k(s'))|, V = L_ηΨ
-  (eq. 3.11) for SADPP, max_a Q for LSPI/LSPE."""
+  (eq. 3.11) for SADPP, max_a Q for LSPI/LSPE; over the rows where `valid` is True
+  (default: all; the batch's values must be finite, as `buffer.newest_rows` makes them)."""
   return mean_bellman_error(ls.rule, all_preferences(ls, new_state, batch.obs), batch.reward,
-                            all_preferences(ls, state, batch.next_obs), hp)
+                            all_preferences(ls, state, batch.next_obs), hp, valid)
 
 
 # The learner's functions -------------------------------------------------------------------
@@ -463,8 +472,10 @@ def preferences(ls: LinearSpec, state, hparams: HParams, obs):
 
 def fit(ls: LinearSpec, state, buffer: Buffer, batch: Transitions, hparams: HParams):
   """One iteration k: Ψ_k at the reused samples, the rule's targets (`rule_targets`), the
-  solve θ* (`solve`), the update (`update`), the NaN guard (`guard`), the metrics."""
+  solve θ* (`solve`), the update (`update`), the NaN guard (`guard`), the metrics.
+  Quarantined samples weigh 0 (`valid_weights`) and are left out of the Bellman error."""
   data = buffer.data
+  batch, batch_valid = newest_rows(buffer, batch.action.shape[0])
   w = valid_weights(buffer, data.reward.dtype)
   reg = regularizer(w, hparams)
   if ls.dual and buffer.capacity > ls.config.capacity:
@@ -476,7 +487,7 @@ def fit(ls: LinearSpec, state, buffer: Buffer, batch: Transitions, hparams: HPar
   new_weights = update(ls, state, solve(ls, state, buffer, chunk, psi_tm1, quantity, w, reg, hparams), hparams)
   new_state, finite = guard(ls, state, buffer, new_weights)
   metrics = {
-    "bellman_error": bellman_error(ls, new_state, state, batch, hparams),
+    "bellman_error": bellman_error(ls, new_state, state, batch, hparams, batch_valid),
     "fit_residual": fit_residual(ls, new_state, buffer, chunk, psi_t, quantity, w, hparams),
     "nan": ~finite,
   }

@@ -75,7 +75,7 @@ import jax
 import jax.numpy as jnp
 
 from dpp_jax import features
-from dpp_jax.buffer import Buffer, Transitions
+from dpp_jax.buffer import Buffer, Transitions, filled_mask, newest_rows
 from dpp_jax.env import EnvSpec
 from dpp_jax.features import Metric, RBFGrid
 from dpp_jax.hparams import HParams, check_positive_int
@@ -181,17 +181,21 @@ def active_set_init(capacity: int) -> ActiveSet:
   )
 
 
-def active_set_insert(active: ActiveSet, candidates: jax.Array) -> tuple[ActiveSet, jax.Array]:
+def active_set_insert(active: ActiveSet, candidates: jax.Array, valid=None) -> tuple[ActiveSet, jax.Array]:
   """Adds the candidates [K] (flat indices) not yet in the set, in order, while room lasts.
 
-  Duplicates among the candidates and members already in the set are skipped. Fixed
-  shapes throughout: a sort for membership (O((cap + K) log)), a cumsum for the slots.
+  Duplicates among the candidates and members already in the set are skipped, and so are
+  the candidates where `valid` [K] is False (default: none; a quarantined sample's
+  centres, `dpp_jax.buffer`). Fixed shapes throughout: a sort for membership
+  (O((cap + K) log)), a cumsum for the slots.
 
   Returns:
     (the grown set, int32 [] number added).
   """
   capacity = active.index.shape[0]
   candidates = candidates.astype(jnp.int32)
+  if valid is not None:  # invalid ones sort last, as the sentinel no real index equals
+    candidates = jnp.where(valid, candidates, _SENTINEL)
   members = jnp.sort(jnp.where(active.mask, active.index, _SENTINEL))
   pos = jnp.minimum(jnp.searchsorted(members, candidates), capacity - 1)
   known = members[pos] == candidates
@@ -200,6 +204,8 @@ def active_set_insert(active: ActiveSet, candidates: jax.Array) -> tuple[ActiveS
   first_ranked = jnp.concatenate([jnp.ones((1,), bool), ranked[1:] != ranked[:-1]])
   first = jnp.zeros(candidates.shape, bool).at[order].set(first_ranked)
   new = first & ~known
+  if valid is not None:
+    new = new & valid
   slot = active.size + jnp.cumsum(new, dtype=jnp.int32) - 1
   accept = new & (slot < capacity)
   index = active.index.at[jnp.where(accept, slot, capacity)].set(candidates, mode="drop")
@@ -335,19 +341,22 @@ def all_preferences(ls: LocalSpec, state: LUDPPState, obs, batch_size=None):
 # The stages of one fit ----------------------------------------------------------------------
 
 
-def select_active(ls: LocalSpec, state: LUDPPState, batch: Transitions) -> tuple[ActiveSet, jax.Array]:
+def select_active(ls: LocalSpec, state: LUDPPState, batch: Transitions, valid=None) -> tuple[ActiveSet, jax.Array]:
   """Step 1, NNS (eq. 4.5, Alg. 5 line 4): i_active from the P_NNS grid centres nearest to
   each new sample, added to an empty set ("iteration") or to the last one ("cumulative");
-  the ``full`` flag is sticky either way.
+  the ``full`` flag is sticky either way. Samples where `valid` [B] is False (quarantined)
+  add no centre.
 
   Returns:
     (the active set, int32 [] number of slots added).
   """
   nearest = jax.vmap(lambda o, a: features.nearest_centers(ls.grid, o, a, ls.config.num_nearest,
                                                            metric=ls.config.metric)[0])
-  candidates = nearest(batch.obs, batch.action).reshape(-1)
+  near = nearest(batch.obs, batch.action)  # [B, P_NNS]
+  if valid is not None:
+    valid = jnp.broadcast_to(valid[:, None], near.shape).reshape(-1)
   start = state.active if ls.cumulative else active_set_init(ls.config.capacity)._replace(full=state.active.full)
-  return active_set_insert(start, candidates)
+  return active_set_insert(start, near.reshape(-1), valid)
 
 
 def targets(ls: LocalSpec, state: LUDPPState, active: ActiveSet, data: Transitions, chunk: int, hp: HParams):
@@ -437,22 +446,25 @@ def update(ls: LocalSpec, state: LUDPPState, active: ActiveSet, theta_active):
 
 
 def fit_residual(ls: LocalSpec, active: ActiveSet, theta_active, data: Transitions, chunk: int, quantity, reward, w,
-                 hp: HParams):
+                 hp: HParams, filled=None):
   """RMS over the reused samples of Ψ'_{k+1}(s_n, a_n) − t_n, t_n the target the active block
-  was fitted to: y (LUDPP), r̃ + γQ'_{k+1}(s', π_k(s')) (LULSPI, the LSTD-Q fixed point)."""
+  was fitted to: y (LUDPP), r̃ + γQ'_{k+1}(s', π_k(s')) (LULSPI, the LSTD-Q fixed point).
+  `filled`: the filled rows' weights (`linear.rms`)."""
   fitted = at_action(active_preferences(ls, theta_active, active, data.obs, chunk), data.action)
   if ls.rule == "sadpp":
     target = quantity
   else:
     q_next = at_action(active_preferences(ls, theta_active, active, data.next_obs, chunk), quantity)
     target = reward + hp.gamma * q_next
-  return rms(jnp.where(w > 0, fitted - target, 0.0), w)
+  return rms(jnp.where(w > 0, fitted - target, 0.0), w, filled)
 
 
-def bellman_error(ls: LocalSpec, new_state: LUDPPState, state: LUDPPState, batch: Transitions, hp: HParams):
-  """Eq. 5.10 over the iteration's new samples with the full Ψ: mean |V_{k+1}(s) − (r + γV_k(s'))|."""
+def bellman_error(ls: LocalSpec, new_state: LUDPPState, state: LUDPPState, batch: Transitions, hp: HParams,
+                  valid=None):
+  """Eq. 5.10 over the iteration's new samples with the full Ψ: mean |V_{k+1}(s) − (r + γV_k(s'))|,
+  over the rows where `valid` is True (default: all)."""
   return mean_bellman_error(ls.rule, all_preferences(ls, new_state, batch.obs), batch.reward,
-                            all_preferences(ls, state, batch.next_obs), hp)
+                            all_preferences(ls, state, batch.next_obs), hp, valid)
 
 
 # The learner's functions -------------------------------------------------------------------
@@ -473,11 +485,14 @@ def preferences(ls: LocalSpec, state: LUDPPState, hparams: HParams, obs):
 
 def fit(ls: LocalSpec, state: LUDPPState, buffer: Buffer, batch: Transitions, hparams: HParams):
   """One iteration of Alg. 5: NNS (`select_active`), targets (`targets`), the active solve
-  (`primal_solve` or `dual_solve`), the write-back (`update`), the metrics."""
+  (`primal_solve` or `dual_solve`), the write-back (`update`), the metrics. Quarantined
+  samples (`dpp_jax.buffer`) weigh 0 in the solve, add no active centre and are left out
+  of the Bellman error."""
   data = buffer.data
   w = valid_weights(buffer, data.reward.dtype)
   reg = regularizer(w, hparams)
-  active, num_added = select_active(ls, state, batch)
+  batch, batch_valid = newest_rows(buffer, batch.action.shape[0])
+  active, num_added = select_active(ls, state, batch, batch_valid)
   chunk = chunk_rows(buffer, batch.action.shape[0])
   quantity, reward = targets(ls, state, active, data, chunk, hparams)
   if ls.config.solver == "dual":
@@ -485,13 +500,14 @@ def fit(ls: LocalSpec, state: LUDPPState, buffer: Buffer, batch: Transitions, hp
   else:
     theta_active = primal_solve(ls, active, buffer, chunk, quantity, reward, w, reg, hparams)
   new_state, finite = update(ls, state, active, theta_active)
-  residual = fit_residual(ls, active, theta_active, data, chunk, quantity, reward, w, hparams)
+  residual = fit_residual(ls, active, theta_active, data, chunk, quantity, reward, w, hparams,
+                          filled_mask(buffer).astype(w.dtype))
   metrics = {
     "active_count": active.size,
     "active_fraction": active.size.astype(w.dtype) / ls.grid.size,
     "active_added": num_added,
     "active_full": active.full,
-    "bellman_error": bellman_error(ls, new_state, state, batch, hparams),
+    "bellman_error": bellman_error(ls, new_state, state, batch, hparams, batch_valid),
     "fit_residual": residual,
     "nan": ~finite,
   }
