@@ -20,8 +20,11 @@ older one); the meta comparison before any array is read (`CheckpointMismatchErr
 each differing field; only `train_config.iterations` may change, padding or cutting the
 sample buffer); the writer lock; the synchronous removal of a killed save's temporaries
 when a writer opens the directory; old steps renamed into `DIR/.trash` (orbax's
-`todelete_subdir`) and deleted only after the new step is in place; and the refusal to
-save non-finite learner weights (`NonFiniteError`).
+`todelete_subdir`) and deleted only after the new step is in place; the refusal to
+save non-finite learner weights (`NonFiniteError`); and the restore of checkpoints
+written before a field existed (`_ADDED_META_FIELDS` and the tables beside it: the
+field reads as the value that reproduces the older code, e.g. `HParams.learning_rate`'s
+default, and `Buffer.valid` is rebuilt from `size`, any non-finite row quarantined).
 """
 
 from __future__ import annotations
@@ -51,6 +54,28 @@ _CORRUPT = ".corrupt"
 _LOCK = ".lock"
 # The one meta field allowed to differ on resume (it only sizes the sample buffer).
 _ITERATIONS_FIELD = "train_config.iterations"
+
+# Checkpoints written before a field existed. Every field added to what is saved since the
+# format was first written is listed here with the value that reproduces what the code did
+# before it (a field without such a value must not be listed: its old checkpoints are
+# then refused, naming it). A saved meta that lacks a listed field reads as if it held
+# this value, so `restore` compares the current value against it; a state or history
+# without a listed array gets it filled in (`_fill_added`). Add new fields here.
+_ADDED_META_FIELDS = {
+  "train_config.stop_at_success": False,  # TrainConfig, with the best-policy keeping below
+  "train_config.keep_best": False,
+  "hparams.learning_rate": HParams._field_defaults["learning_rate"],  # one per run in a sweep
+}
+_ADDED_LEARNER_FIELDS = {  # learner_config.type -> {field: value before it existed}
+  "KernelConfig": {"regularizer": "sigma2_n"},
+  "LUDPPConfig": {"solver": "primal", "block": 2048},
+}
+_VALID_PATH = "state.buffer.valid"  # Buffer.valid, the quarantine mask (dpp_jax.buffer)
+_ADDED_METRICS = {  # metric -> its value in the iterations saved before it existed
+  "quarantined": 0,  # dpp_jax.buffer's quarantine: no sample was left out then
+  "invalid_hparams": 0,  # the traced check: the values were validated before the run
+  "solve_jitter": float("nan"),  # the kernel learners' jitter: not recorded then
+}
 
 
 class CheckpointError(Exception):
@@ -111,6 +136,37 @@ class Restored(NamedTuple):
 
 
 # ----------------------------------------------------------------------------- meta
+
+
+def with_added_fields(saved: Mapping, current: Mapping) -> dict:
+  """The saved meta with each field of `_ADDED_META_FIELDS` / `_ADDED_LEARNER_FIELDS` that
+  it lacks (a checkpoint written before the field existed) and the current meta has, set
+  to the value that reproduces the code before the field (per run for a sweep's
+  hyperparameters)."""
+  return _fill_added_fields(saved, current)[0]
+
+
+def _fill_added_fields(saved: Mapping, current: Mapping) -> tuple[dict, set]:
+  """`with_added_fields` and the dotted names of the fields it filled in."""
+  out, filled = json.loads(json.dumps(_jsonable(dict(saved)))), set()
+  for dotted, value in _ADDED_META_FIELDS.items():
+    section, name = dotted.split(".")
+    have, now = out.get(section), current.get(section)
+    if not isinstance(have, dict) or not isinstance(now, dict) or name in have or name not in now:
+      continue
+    if section == "hparams":
+      value = float(np.asarray(value, np.float64))
+      runs = next((v for v in have.values() if isinstance(v, list)), None)
+      value = [value] * len(runs) if runs is not None else value
+    have[name] = value
+    filled.add(dotted)
+  learner, now = out.get("learner_config"), current.get("learner_config")
+  if isinstance(learner, dict) and isinstance(now, dict) and learner.get("type") == now.get("type"):
+    for name, value in _ADDED_LEARNER_FIELDS.get(learner.get("type"), {}).items():
+      if name not in learner and name in now:
+        learner[name] = value
+        filled.add(f"learner_config.{name}")
+  return out, filled
 
 
 def _jsonable(obj):
@@ -664,7 +720,10 @@ class Checkpointer:
       try:
         saved_meta, manifest = self._read_json(s, "meta", "manifest")
         self._check_integrity(s, saved_meta, manifest)  # damage falls back, unlike a mismatch
-        diffs = meta_differences(saved_meta, current, step=s)
+        with_added, added = _fill_added_fields(saved_meta, current)
+        diffs = [d + (" (not in this older checkpoint: read as the value the code had before the field)"
+                      if d.split(":")[0] in added else "")
+                 for d in meta_differences(with_added, current, step=s)]
         if diffs:
           raise CheckpointMismatchError(
             f"checkpoint {self._step_dir(s)} was written with a different configuration:\n  "
@@ -701,13 +760,16 @@ class Checkpointer:
       raise CheckpointMismatchError(
         f"checkpoint {where} holds {_runs(manifest.get('batch'))}, the target {_runs(batch)}")
     wanted = _describe("state", target, with_crc=False)
-    resized = self._check_shapes(where, saved, wanted, saved_meta, current_meta, batch)
-    read_target = target
+    added = _added_paths(saved, wanted)  # arrays the checkpoint predates (filled below)
+    legacy = _without_added(target, added, self._saved_keys(step))  # the target in the checkpoint's structure
+    resized = self._check_shapes(where, saved, {p: e for p, e in wanted.items() if p not in added}, saved_meta,
+                                 current_meta, batch)
+    read_target = legacy
     if resized:
       read_target = jax.tree_util.tree_map_with_path(
         lambda p, x: jax.ShapeDtypeStruct(tuple(saved["state" + jax.tree_util.keystr(p)]["shape"]), x.dtype, sharding=x.sharding)
         if "state" + jax.tree_util.keystr(p) in resized else x,
-        target,
+        legacy,
       )
     history_paths = [p for p in saved if p.startswith("history")]
     items = dict(state=ocp.args.StandardRestore(read_target))
@@ -719,7 +781,7 @@ class Checkpointer:
       history = {str(k): np.asarray(v) for k, v in (out["history"] if history_paths else {}).items()}
     except Exception as e:  # noqa: BLE001 -- orbax/tensorstore raise many types
       raise CheckpointCorruptError(f"checkpoint {where}: arrays cannot be read (damaged or incomplete?): {_first_line(e)}") from e
-    paths_leaves, treedef = jax.tree_util.tree_flatten_with_path(state)
+    paths_leaves, _ = jax.tree_util.tree_flatten_with_path(state)
     paths = ["state" + jax.tree_util.keystr(p) for p, _ in paths_leaves]
     hosts = [_host(x) for _, x in paths_leaves]  # one device-to-host copy per array
     got = {path: {"shape": list(np.shape(x)), "dtype": str(x.dtype), "crc32": _crc(h)}
@@ -732,13 +794,33 @@ class Checkpointer:
         raise CheckpointCorruptError(
           f"checkpoint {where}: {path} does not match its manifest (saved {_entry(entry)}, read {_entry(got[path])})")
     axis = 0 if batch is None else 1
-    targets = jax.tree.leaves(target)
+    host_by_path, read_by_path = {}, {}
+    for path, (_, x), h, t in zip(paths, paths_leaves, hosts, jax.tree.leaves(legacy)):
+      host_by_path[path] = _resize_rows(h, t.shape[axis], axis) if path in resized else h
+      read_by_path[path] = x
+    changed = set(resized) | _fill_added(host_by_path, added, wanted, axis)
     leaves = []
-    for path, (_, x), h, t in zip(paths, paths_leaves, hosts, targets):
-      if path in resized:
-        h = _resize_rows(h, t.shape[axis], axis)
-      leaves.append(_place(h, x, t, path in resized))
+    target_leaves, treedef = jax.tree_util.tree_flatten_with_path(target)
+    for p, t in target_leaves:
+      path = "state" + jax.tree_util.keystr(p)
+      leaves.append(_place(host_by_path[path], read_by_path.get(path), t, path in changed))
     return jax.tree_util.tree_unflatten(treedef, leaves), history
+
+  def _saved_keys(self, step: int) -> set | None:
+    """The top-level field names of the saved `TrainState` (orbax's tree metadata of the
+    state item), or None when they cannot be read (the restore then reports the damage)."""
+    from etils import epath
+
+    try:
+      handler = self._ocp.StandardCheckpointHandler()
+      try:
+        tree = handler.metadata(epath.Path(self._step_dir(step)) / "state")
+      finally:
+        handler.close()
+      tree = getattr(tree, "tree", tree)
+      return set(tree) if isinstance(tree, dict) else None
+    except Exception:  # noqa: BLE001 -- orbax raises many types; the restore itself reports it
+      return None
 
   def _check_shapes(self, where, saved, wanted, saved_meta, current_meta, batch) -> set:
     """Paths of buffer arrays to pad/cut (iterations changed); raises on any other mismatch."""
@@ -760,13 +842,86 @@ class Checkpointer:
       if s["shape"] != w["shape"]:
         same_but_rows = (len(s["shape"]) == len(w["shape"]) > axis
                          and [d for i, d in enumerate(s["shape"]) if i != axis] == [d for i, d in enumerate(w["shape"]) if i != axis])
-        if iterations_changed and (path.startswith("state.buffer.data") or path == "state.buffer.valid") and same_but_rows:
+        if iterations_changed and (path.startswith("state.buffer.data") or path == _VALID_PATH) and same_but_rows:
           resized.add(path)
         else:
           problems.append(f"{path}: saved shape {s['shape']}, target {w['shape']}")
     if problems:
       raise CheckpointMismatchError(f"checkpoint {where} does not fit the target state:\n  " + "\n  ".join(problems))
     return resized
+
+
+class _TrainStateBeforeKeeping(NamedTuple):
+  """`dpp_jax.train.TrainState` as checkpoints saved it before ``best`` and ``held`` (the
+  keeping options of `TrainConfig`) existed (a read target)."""
+
+  learner_state: Any
+  buffer: Any
+  key: Any
+  iteration: Any
+
+
+class _BufferWithoutValid(NamedTuple):
+  """`dpp_jax.buffer.Buffer` as checkpoints saved it before `Buffer.valid` (a read target)."""
+
+  data: Any
+  size: Any
+
+
+def _added_paths(saved: Mapping, wanted: Mapping) -> set:
+  """The target's arrays that the checkpoint lacks and `_fill_added` can supply: the
+  buffer's quarantine mask and the held metrics of `_ADDED_METRICS`."""
+  held = {f"state.held.metrics['{name}']" for name in _ADDED_METRICS}
+  return {p for p in wanted if p not in saved and (p == _VALID_PATH or p in held)}
+
+
+def _without_added(target, added: set, saved_keys: set | None):
+  """`target` without the `added` arrays: the structure the checkpoint was saved in. A
+  state saved before `TrainState` had ``best`` and ``held`` (`saved_keys` lacks them)
+  is read without them when the target's are None (no keeping option asked for; the
+  meta comparison has refused a resume that asks for one)."""
+  if (saved_keys is not None and not {"best", "held"} & saved_keys and target.best is None and target.held is None
+      and set(_TrainStateBeforeKeeping._fields) <= saved_keys):
+    target = _TrainStateBeforeKeeping(target.learner_state, target.buffer, target.key, target.iteration)
+  if _VALID_PATH in added:
+    target = target._replace(buffer=_BufferWithoutValid(target.buffer.data, target.buffer.size))
+  names = {name for name in _ADDED_METRICS if f"state.held.metrics['{name}']" in added}
+  if names:
+    held = target.held
+    target = target._replace(held=held._replace(metrics={k: v for k, v in held.metrics.items() if k not in names}))
+  return target
+
+
+def _fill_added(hosts: dict, added: set, wanted: Mapping, axis: int) -> set:
+  """Fills `hosts` (path -> NumPy array, in place) with the `added` arrays and returns the
+  paths whose arrays were made or changed here.
+
+  `Buffer.valid` of a checkpoint saved before the quarantine is ``row < size``, and a
+  filled row holding a non-finite value (the older code stored NaN rewards as they came)
+  is quarantined as `buffer.buffer_add` would have: valid False, its values zeroed, so
+  the resumed run learns on as a new one would. A held metric gets its `_ADDED_METRICS` value."""
+  changed = set()
+  for path in added:
+    if path != _VALID_PATH:
+      entry, name = wanted[path], path.split("'")[1]
+      hosts[path] = np.full(entry["shape"], _ADDED_METRICS[name], np.dtype(entry["dtype"]))
+      changed.add(path)
+  if _VALID_PATH not in added:
+    return changed
+  prefix = "state.buffer.data"
+  obs, reward, next_obs = (hosts[f"{prefix}.{name}"] for name in ("obs", "reward", "next_obs"))
+  size = np.asarray(hosts["state.buffer.size"])
+  capacity = reward.shape[axis]
+  finite = np.isfinite(reward) & np.isfinite(obs).all(axis=-1) & np.isfinite(next_obs).all(axis=-1)
+  valid = (np.arange(capacity) < size[..., None]) & finite
+  hosts[_VALID_PATH] = valid
+  changed.add(_VALID_PATH)
+  if not finite.all():
+    for name, x in (("obs", obs), ("reward", reward), ("next_obs", next_obs)):
+      keep = finite if x.ndim == finite.ndim else finite[..., None]
+      hosts[f"{prefix}.{name}"] = np.where(keep, x, np.zeros((), x.dtype))
+      changed.add(f"{prefix}.{name}")
+  return changed
 
 
 def _runs(batch):
@@ -836,9 +991,22 @@ def _compiled_chunk(run: Callable, num_iterations: int, batched: bool, donate: b
   return jax.jit(fn, donate_argnums=(0,) if donate else ())
 
 
+def _with_added_metrics(metrics: dict, chunk: dict, axis: int) -> dict:
+  """The earlier iterations' `metrics` with each metric of `_ADDED_METRICS` that the new
+  `chunk` has and they lack (they were saved before it existed), set to its table value."""
+  missing = [k for k in chunk if k not in metrics and k in _ADDED_METRICS]
+  if not missing or not metrics:
+    return metrics
+  rows = np.shape(next(iter(metrics.values())))[: axis + 1]
+  filled = {k: np.full(rows + np.shape(chunk[k])[axis + 1:], _ADDED_METRICS[k], np.asarray(chunk[k]).dtype)
+            for k in missing}
+  return {**metrics, **filled}
+
+
 def _concat(metrics: dict | None, chunk: dict, axis: int) -> dict:
   if not metrics:
     return dict(chunk)
+  metrics = _with_added_metrics(metrics, chunk, axis)
   if set(metrics) != set(chunk):
     raise ValueError(f"metric names changed between chunks: {sorted(metrics)} vs {sorted(chunk)}")
   return {k: np.concatenate([metrics[k], chunk[k]], axis=axis) for k in chunk}

@@ -131,6 +131,80 @@ def test_a_different_static_config_or_algorithm_is_refused_naming_the_field(save
   assert c.all_steps() == [5, 10]  # nothing was moved or deleted
 
 
+V0 = os.path.join(TESTS, "data", "checkpoint_v0")
+V0_CFG = TrainConfig(iterations=4, rollouts=2, steps=8)
+V0_LEARNER = kdpp(ENV.spec, capacity=16)
+V0_TRAINER = make_trainer(ENV, V0_LEARNER, V0_CFG)
+
+
+def test_a_checkpoint_of_an_older_version_restores_and_continues_exactly(tmp_path):
+  """tests/data/checkpoint_v0 (tests/data/make_checkpoint_v0.py): step 2 of a 2-run kdpp
+  sweep written by the code of commit 7851580^, before HParams.learning_rate, the keeping
+  options, KernelConfig.regularizer, the invalid_hparams / solve_jitter metrics and the
+  buffer's quarantine mask. It restores with today's meta (the missing fields read as the
+  values the older code had), its buffer's `valid` is `row < size`, and continued to 4
+  iterations it equals a run of today's code from the start."""
+  directory = tmp_path / "v0"
+  shutil.copytree(V0, directory)
+  meta = ck.run_meta(ENV, V0_LEARNER, V0_CFG, SWEEP.host_hparams, seeds=[0, 1])
+  target = ck.abstract_state(V0_TRAINER, SWEEP.keys, SWEEP.hparams, batched=True)
+  with ck.Checkpointer(directory) as c:
+    saved = c.read_meta()
+    assert "learning_rate" not in saved["hparams"] and "keep_best" not in saved["train_config"]
+    assert "regularizer" not in saved["learner_config"]  # really an older checkpoint
+    other = ck.run_meta(ENV, V0_LEARNER, V0_CFG, make_sweep(HP._replace(learning_rate=0.01), seeds=[0, 1]).host_hparams,
+                        seeds=[0, 1])
+    with pytest.raises(ck.CheckpointMismatchError, match=r"hparams.learning_rate: saved \[0.001, 0.001\], now "
+                                                         r"\[0.01, 0.01\] \(not in this older checkpoint"):
+      c.restore(target, other)  # the filled-in default is compared like a saved value
+    restored = c.restore(target, meta)
+    assert restored.step == 2 and "quarantined" not in restored.metrics
+    valid = np.asarray(restored.state.buffer.valid)
+    assert valid.shape == (2, V0_CFG.buffer_capacity) and valid.dtype == bool
+    np.testing.assert_array_equal(valid, np.arange(V0_CFG.buffer_capacity)[None] < np.asarray(restored.state.buffer.size)[:, None])
+    assert restored.state.best is None and restored.state.held is None
+    result = ck.train_with_checkpoints(V0_TRAINER, restored.state, SWEEP.hparams, 4, 2, c, meta=meta,
+                                       metrics=restored.metrics, seconds=restored.seconds)
+    again = c.restore(target, meta)  # the new step is today's format
+    assert again.step == 4 and again.metrics["quarantined"].shape == (2, 4)
+  straight = ck.train_with_checkpoints(V0_TRAINER, _init(V0_TRAINER), SWEEP.hparams, 4, 2)
+  _assert_trees_equal(result.state, straight.state)
+  assert set(result.metrics) == set(straight.metrics)
+  for name, want in straight.metrics.items():
+    got = result.metrics[name]
+    np.testing.assert_array_equal(got[:, 2:], want[:, 2:], err_msg=name)  # continued by today's code
+  old = {name: result.metrics[name][:, :2] for name in ("quarantined", "invalid_hparams", "solve_jitter")}
+  assert not old["quarantined"].any() and not old["invalid_hparams"].any() and np.isnan(old["solve_jitter"]).all()
+  for name in ("test_reward", "dictionary_size", "nan", "bellman_error", "explore_reward"):
+    np.testing.assert_allclose(result.metrics[name][:, :2], straight.metrics[name][:, :2], rtol=1e-6, err_msg=name)
+
+
+def test_an_older_buffer_holding_nan_is_quarantined_on_restore(tmp_path):
+  """The older code stored a NaN reward as it came. A state saved in that layout (a
+  `Buffer` without `valid`, written here through a stand-in NamedTuple) restores with the
+  row quarantined: `valid` False and its values zeroed, as `buffer_add` does now."""
+  from typing import Any, NamedTuple
+
+  class OldBuffer(NamedTuple):
+    data: Any
+    size: Any
+
+  state = _init()
+  reward = state.buffer.data.reward.at[1, 3].set(jnp.nan)
+  size = jnp.full((2,), 5, jnp.int32)
+  old = state._replace(buffer=OldBuffer(state.buffer.data._replace(reward=reward), size), iteration=jnp.zeros((2,), jnp.int32))
+  with ck.Checkpointer(tmp_path / "old") as c:
+    c.save(0, old, {}, META)
+    restored = c.restore(_target(), META)
+  valid = np.asarray(restored.state.buffer.valid)
+  want = np.arange(CFG.buffer_capacity)[None] < 5
+  want = np.broadcast_to(want, valid.shape).copy()
+  want[1, 3] = False
+  np.testing.assert_array_equal(valid, want)
+  assert np.isfinite(np.asarray(restored.state.buffer.data.reward)).all()
+  assert float(restored.state.buffer.data.reward[1, 3]) == 0.0
+
+
 def test_more_iterations_pads_the_buffer(saved, tmp_path):
   directory, result, _ = saved
   longer = TrainConfig(iterations=14, rollouts=2, steps=8)
