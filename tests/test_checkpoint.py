@@ -143,7 +143,8 @@ def test_a_checkpoint_of_an_older_version_restores_and_continues_exactly(tmp_pat
   options, KernelConfig.regularizer, the invalid_hparams / solve_jitter metrics and the
   buffer's quarantine mask. It restores with today's meta (the missing fields read as the
   values the older code had), its buffer's `valid` is `row < size`, and continued to 4
-  iterations it equals a run of today's code from the start."""
+  iterations it equals today's code continuing the restored state (bit-exact) and a run
+  from the start (to float rounding: the saved part was computed on another CPU)."""
   directory = tmp_path / "v0"
   shutil.copytree(V0, directory)
   meta = ck.run_meta(ENV, V0_LEARNER, V0_CFG, SWEEP.host_hparams, seeds=[0, 1])
@@ -167,12 +168,19 @@ def test_a_checkpoint_of_an_older_version_restores_and_continues_exactly(tmp_pat
                                        metrics=restored.metrics, seconds=restored.seconds)
     again = c.restore(target, meta)  # the new step is today's format
     assert again.step == 4 and again.metrics["quarantined"].shape == (2, 4)
+  # Continued by today's code: bit-exact against the same continuation without a checkpointer.
+  # Against a run from the start only to float rounding: the saved iterations were computed
+  # on another CPU, whose vector width rounds the factor's last bits differently.
+  plain = ck.train_with_checkpoints(V0_TRAINER, restored.state, SWEEP.hparams, 4, 2, metrics=restored.metrics)
+  _assert_trees_equal(result.state, plain.state)
   straight = ck.train_with_checkpoints(V0_TRAINER, _init(V0_TRAINER), SWEEP.hparams, 4, 2)
-  _assert_trees_equal(result.state, straight.state)
+  for x, y in zip(jax.tree.leaves(result.state), jax.tree.leaves(straight.state)):
+    np.testing.assert_allclose(np.asarray(x, float), np.asarray(y, float), rtol=1e-4, atol=1e-5)
   assert set(result.metrics) == set(straight.metrics)
   for name, want in straight.metrics.items():
     got = result.metrics[name]
-    np.testing.assert_array_equal(got[:, 2:], want[:, 2:], err_msg=name)  # continued by today's code
+    np.testing.assert_array_equal(got[:, 2:], plain.metrics[name][:, 2:], err_msg=name)
+    np.testing.assert_allclose(got[:, 2:], want[:, 2:], rtol=1e-4, atol=1e-5, err_msg=name)
   old = {name: result.metrics[name][:, :2] for name in ("quarantined", "invalid_hparams", "solve_jitter")}
   assert not old["quarantined"].any() and not old["invalid_hparams"].any() and np.isnan(old["solve_jitter"]).all()
   for name in ("test_reward", "dictionary_size", "nan", "bellman_error", "explore_reward"):
