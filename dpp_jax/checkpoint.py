@@ -70,6 +70,10 @@ _ADDED_LEARNER_FIELDS = {  # learner_config.type -> {field: value before it exis
   "KernelConfig": {"regularizer": "sigma2_n"},
   "LUDPPConfig": {"solver": "primal", "block": 2048},
 }
+# Fields that change how a fit is computed, not what it computes (the state's shapes are the
+# same): the compare skips them, so a run resumes under another value, continuing equal up
+# to float rounding (KernelConfig.buckets runs the same fit at a smaller capacity).
+_EXECUTION_FIELDS = frozenset({"learner_config.buckets"})
 _VALID_PATH = "state.buffer.valid"  # Buffer.valid, the quarantine mask (dpp_jax.buffer)
 _ADDED_METRICS = {  # metric -> its value in the iterations saved before it existed
   "quarantined": 0,  # dpp_jax.buffer's quarantine: no sample was left out then
@@ -251,12 +255,15 @@ def _short(value, limit=80) -> str:
 def meta_differences(saved: Mapping, current: Mapping, *, step: int | None = None) -> list[str]:
   """Human-readable differences `field: saved X, now Y` (the algorithm first).
 
-  `train_config.iterations` may differ as long as the current value is >= `step`.
+  `train_config.iterations` may differ as long as the current value is >= `step`; the
+  fields of `_EXECUTION_FIELDS` (how, not what, a fit computes) may differ freely.
   """
   a, b = _flatten(_jsonable(dict(saved))), _flatten(_jsonable(dict(current)))
   keys = sorted(set(a) | set(b), key=lambda k: (k != "algo", k))
   out = []
   for key in keys:
+    if key in _EXECUTION_FIELDS:
+      continue
     if key == _ITERATIONS_FIELD and key in a and key in b:
       if step is not None and b[key] < step:
         out.append(f"{key}: the checkpoint is at iteration {step}, past the requested {b[key]}")

@@ -136,7 +136,7 @@ def help_epilog() -> str:
   from dpp_jax.presets import ENV_PRESETS
 
   families = {
-    "kernel dictionary (--capacity, --ridge, --prior, --regularizer)": learner_registry.KERNEL_ALGOS,
+    "kernel dictionary (--capacity, --buckets, --ridge, --prior, --regularizer)": learner_registry.KERNEL_ALGOS,
     "RBF grid (--rbf-per-dim, --solver; ludpp/lulspi: --nearest, --active-capacity)": learner_registry.GRID_ALGOS,
     "neural (--learning-rate)": tuple(a for a in learner_registry.LEARNERS
                                       if a not in learner_registry.KERNEL_ALGOS + learner_registry.GRID_ALGOS),
@@ -193,6 +193,8 @@ def build_parser() -> argparse.ArgumentParser:
   for flag, field in HPARAM_FLAGS.items():
     p.add_argument(f"--{flag}", type=_float_list, help=f"{field} (comma-separated list sweeps)")
   p.add_argument("--capacity", type=int, help="kernel dictionary capacity C")
+  p.add_argument("--buckets", type=int, help="kernel learners: smallest capacity bucket (default 256; 0 runs every "
+                 "iteration at C): the loop works at 256, 1024, … slots while the dictionary fits")
   p.add_argument("--ridge", choices=["feature", "sor"], help="KDPP ridge form")
   p.add_argument("--prior", choices=["zero", "mean", "min"], help="kernel learners: the value of Ψ away from data")
   p.add_argument("--regularizer", choices=["sigma2_n", "sigma2"],
@@ -240,7 +242,7 @@ def build_env(args):
 def learner_options(args, env, preset, train_cfg) -> dict:
   """The static learner configuration from the preset and the flags of the algorithm's family."""
   if args.algo not in learner_registry.KERNEL_ALGOS:
-    for flag in ("capacity", "ridge", "prior", "regularizer"):
+    for flag in ("capacity", "buckets", "ridge", "prior", "regularizer"):
       if getattr(args, flag) is not None:
         raise ValueError(f"--{flag} applies to the kernel learners ({', '.join(learner_registry.KERNEL_ALGOS)}), "
                          f"not to {args.algo}")
@@ -258,7 +260,7 @@ def learner_options(args, env, preset, train_cfg) -> dict:
   if args.algo in ("deep_dpp", "deep_fqi"):
     return {}  # the MLP's static defaults (learners/deep.py); its step size is --learning-rate
   options = dict(preset.learner)
-  for name in ("capacity", "ridge", "prior", "regularizer"):
+  for name in ("capacity", "buckets", "ridge", "prior", "regularizer"):
     if getattr(args, name) is not None:
       options[name] = getattr(args, name)
   return options

@@ -50,7 +50,7 @@ from dpp_jax import operators
 from dpp_jax.buffer import Buffer, Transitions, buffer_add, buffer_init, masked_mean, newest_rows, quarantine
 from dpp_jax.env import Env
 from dpp_jax.hparams import HParams, check_positive_int, hparams_violations, validate_hparams
-from dpp_jax.learners.base import Learner, policy_snapshot
+from dpp_jax.learners.base import CapacityPlan, Learner, policy_snapshot
 
 
 @dataclasses.dataclass(frozen=True)
@@ -373,7 +373,88 @@ def loop_run(loop: Loop, state: TrainState, hparams: HParams, num_iterations: in
     if done + num_iterations > loop.config.iterations:
       raise ValueError(f"num_iterations={num_iterations} after {done} iterations passes the "
                        f"{loop.config.iterations} iterations this trainer's buffer holds (TrainConfig.iterations)")
-  return jax.lax.scan(lambda s, x: loop_iteration(loop, hparams, s, x), state, None, length=num_iterations)
+  plan = loop.learner.capacity
+  if plan is None or len(plan.ladder) == 1:
+    return jax.lax.scan(lambda s, x: loop_iteration(loop, hparams, s, x), state, None, length=num_iterations)
+  return bucketed_run(loop, plan, state, hparams, num_iterations)
+
+
+@jax.custom_batching.custom_vmap
+def every_run(x):
+  """bool []: `x`, and under `jax.vmap` whether `x` holds for every run of the batch, as
+  one unbatched value (so a `while_loop` on it stays one loop, not a masked one)."""
+  return x
+
+
+@every_run.def_vmap
+def _every_run_vmap(axis_size, in_batched, x):
+  del axis_size
+  return every_run(jnp.all(x, axis=0) if in_batched[0] else x), False  # nested vmaps reduce level by level
+
+
+def _resize_run(plan: CapacityPlan, state: TrainState, capacity: int) -> TrainState:
+  """A run's state with its learner state (and best-policy snapshot) at `capacity`."""
+  best = None if state.best is None else state.best._replace(policy=plan.resize(state.best.policy, capacity))
+  return state._replace(learner_state=plan.resize(state.learner_state, capacity), best=best)
+
+
+def _embed_run(plan: CapacityPlan, full: TrainState, part: TrainState) -> TrainState:
+  """`part` (a `_resize_run` of `full`, run on since) with its learner state and best
+  policy written into `full`'s."""
+  best = None if part.best is None else part.best._replace(policy=plan.embed(full.best.policy, part.best.policy))
+  return part._replace(learner_state=plan.embed(full.learner_state, part.learner_state), best=best)
+
+
+def bucketed_run(loop: Loop, plan: CapacityPlan, state: TrainState, hparams: HParams, num_iterations: int):
+  """`num_iterations` iterations, each at the smallest capacity of `plan.ladder` that
+  holds every run's state: one `while_loop` per bucket, ascending, on the learner built
+  for that capacity. An iteration in which some run's fit needs a slot beyond the bucket
+  (`CapacityPlan.overflowed`) is dropped for the whole batch and repeated — same key,
+  same samples — at the next bucket; a bucket too small for the state at its start runs
+  no iteration. Metrics are written into [num_iterations] arrays, so the result is
+  `lax.scan`'s up to float rounding (the matrices are smaller)."""
+  small = loop._replace(learner=plan.at_capacity(plan.ladder[0]))
+  shapes = jax.eval_shape(lambda s: loop_iteration(small, hparams, s)[1], _resize_run(plan, state, plan.ladder[0]))
+  metrics = jax.tree.map(lambda x: jnp.zeros((num_iterations,) + x.shape, x.dtype), shapes)
+  carry = (jnp.zeros((), jnp.int32), state, metrics)
+  for capacity in plan.ladder[:-1]:
+    fits = ~every_run(plan.size(state.learner_state) >= capacity)
+    carry = jax.lax.cond((carry[0] < num_iterations) & fits, functools.partial(_bucket_phase, loop, plan, capacity, hparams,
+                                                                               num_iterations), lambda c: c, carry)
+    state = carry[1]
+
+  def rest(carry):
+    def step(j, run_out):
+      run, step_metrics = loop_iteration(loop, hparams, run_out[0])
+      return run, jax.tree.map(lambda o, v: o.at[j].set(v), run_out[1], step_metrics)
+
+    return jax.lax.fori_loop(carry[0], num_iterations, step, carry[1:])
+
+  return jax.lax.cond(carry[0] < num_iterations, rest, lambda c: c[1:], carry)
+
+
+def _bucket_phase(loop: Loop, plan: CapacityPlan, capacity: int, hparams: HParams, num_iterations: int, carry):
+  """`bucketed_run`'s iterations at one capacity: from (iterations done, the runs' state
+  at full capacity, metrics) while no run's fit overflows; the state back at full
+  capacity if an iteration was kept (else as it came: then nothing changed)."""
+  part_loop = loop._replace(learner=plan.at_capacity(capacity))
+  done, state, metrics = carry
+
+  def cond(carry):
+    j, _, _, stop = carry
+    return (j < num_iterations) & ~stop
+
+  def body(carry):
+    j, run, out, _ = carry
+    new, step = loop_iteration(part_loop, hparams, run)
+    stop = ~every_run(~plan.overflowed(run.learner_state, new.learner_state))
+    run = jax.tree.map(lambda old, n: jnp.where(stop, old, n), run, new)
+    return j + (~stop).astype(jnp.int32), run, jax.tree.map(lambda o, v: o.at[j].set(v), out, step), stop
+
+  start = (done, _resize_run(plan, state, capacity), metrics, jnp.zeros((), bool))
+  end, part, metrics, _ = jax.lax.while_loop(cond, body, start)
+  state = jax.lax.cond(end > done, functools.partial(_embed_run, plan), lambda old, _: old, state, part)
+  return end, state, metrics
 
 
 def loop_train(loop: Loop, key, hparams: HParams):

@@ -21,6 +21,9 @@ batch's uses through the mask `newest_rows` returns (`dpp_jax.buffer`).
 kernel learners drop their C × C Gram and factor); the loop keeps the snapshot of the
 best test so far when `TrainConfig.keep_best` is set. The default keeps the whole state.
 
+`capacity` (a `CapacityPlan`, the kernel learners') lets the training loop run the
+iterations at a smaller capacity while the state fits (`train.loop_run`).
+
 `hparam_fields` names the `HParams` fields the learner reads (the training loop adds
 `LOOP_FIELDS`: η_explore of the exploration policy). All learners share one `HParams`
 pytree, so that one vmapped sweep takes any learner; a grid over a field the chosen learner
@@ -34,6 +37,32 @@ from __future__ import annotations
 from typing import Any, Callable, NamedTuple
 
 
+class CapacityPlan(NamedTuple):
+  """How a learner with a fixed-capacity state (a kernel dictionary) runs at a smaller
+  capacity while its state fits, so that an iteration's cost follows what the state
+  holds, not what it could hold (`train.bucketed_run`; `KernelConfig.buckets`).
+
+  Attributes:
+    ladder: the capacities, ascending; the last is the learner's own.
+    at_capacity: ``c -> Learner``, the same learner built for c slots (without a plan).
+    resize: ``(state, c) -> state``, a state or its snapshot moved to c slots (exact
+      while what it holds fits).
+    embed: ``(full, part) -> full``, `full` with the slots of `part` (a `resize` of it
+      to fewer slots, since grown within them) written in.
+    size: ``state -> int32 []``, the slots in use.
+    overflowed: ``(state, new_state) -> bool []``, whether the fit from `state` to
+      `new_state` needed more slots than its capacity had (then the loop repeats that
+      iteration at the next capacity).
+  """
+
+  ladder: tuple[int, ...]
+  at_capacity: Callable[[int], Any]
+  resize: Callable[[Any, int], Any]
+  embed: Callable[[Any, Any], Any]
+  size: Callable[[Any], Any]
+  overflowed: Callable[[Any, Any], Any]
+
+
 class Learner(NamedTuple):
   name: str
   init: Callable[..., Any]
@@ -42,6 +71,7 @@ class Learner(NamedTuple):
   config: Any  # static configuration (a frozen dataclass), saved beside checkpoints
   snapshot: Callable[[Any], Any] | None = None  # state -> the part `preferences` reads
   hparam_fields: tuple[str, ...] | None = None  # HParams fields init/preferences/fit read
+  capacity: CapacityPlan | None = None  # smaller capacities the loop may run at (None: always this one)
 
 
 # What the training loop itself reads of HParams (the exploration policy, eq. 5.9).

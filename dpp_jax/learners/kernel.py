@@ -89,12 +89,13 @@ from dpp_jax.buffer import Buffer, Transitions, buffer_valid_mask, masked_mean, 
 from dpp_jax.dictionary import KernelDictionary, dictionary_center, dictionary_init, dictionary_insert
 from dpp_jax.env import EnvSpec
 from dpp_jax.hparams import HParams, check_positive_int
-from dpp_jax.learners.base import Learner
+from dpp_jax.learners.base import CapacityPlan, Learner
 from dpp_jax.solvers import HIGHEST, Solution, masked_solve
 
 Target = Literal["dpp", "greedy"]
 Update = Literal["one_shot", "iterative"]
 TARGETS = ("dpp", "greedy")
+BUCKET_GROWTH = 4  # capacity buckets b, 4b, 16b, …: each is one more copy of the iteration to compile
 UPDATES = ("one_shot", "iterative")
 
 
@@ -133,6 +134,17 @@ class KernelConfig:
       reused samples they differ by a factor N (λ = 250 against 0.01), which is the
       difference between a fit shrunk to the prior and a near-interpolation
       (docs/results.md, the reading study).
+    buckets: the smallest capacity bucket (0: none). The training loop (`train.loop_run`)
+      runs the iterations at capacity c = buckets·4^k (`capacity_ladder`) while every
+      run's dictionary fits in c (under `jax.vmap`, the batch's largest); an iteration
+      that would add an entry beyond c is repeated at the next bucket (the same key, so
+      the same samples), so an iteration costs what the dictionary's size needs — kernel
+      rows, Gram, factor and solve on c slots, the rollouts' Ψ too — not what its
+      capacity would. The state goes in and comes out at [C, …] shapes and a sweep stays
+      one program. Exact up to float rounding: the unused slots are exactly zero (the
+      identity in the factor), so the iteration at c is the one at C on the used block
+      (`resize_state`). Each bucket is one more copy of the iteration in the compiled
+      program. `fit` itself always works at the capacity it was built for.
   """
 
   capacity: int = 1024
@@ -141,9 +153,12 @@ class KernelConfig:
   gram_window: int = 64
   prior: Literal["zero", "mean", "min"] = "mean"
   regularizer: Literal["sigma2_n", "sigma2"] = "sigma2_n"
+  buckets: int = 256
 
   def __post_init__(self):
     check_positive_int("capacity", self.capacity)
+    if isinstance(self.buckets, bool) or not isinstance(self.buckets, (int, np.integer)) or self.buckets < 0:
+      raise ValueError(f"buckets must be an integer >= 0 (0: no capacity buckets), got {self.buckets!r}")
     if self.prior not in ("zero", "mean", "min"):
       raise ValueError(f"prior must be 'zero', 'mean' or 'min', got {self.prior!r}")
     if self.gram not in ("incremental", "full"):
@@ -574,6 +589,76 @@ def fit(ks: KernelSpec, state: KernelState, buffer: Buffer, batch: Transitions, 
   return new_state, metrics
 
 
+# Capacity buckets: cost that follows the dictionary's size (KernelConfig.buckets) -------
+
+
+def capacity_ladder(config: KernelConfig) -> tuple[int, ...]:
+  """The capacities a run may work at: buckets·4^k below the capacity, then the capacity."""
+  capacity, bucket = config.capacity, config.buckets
+  sizes = []
+  while 0 < bucket < capacity:
+    sizes.append(bucket)
+    bucket *= BUCKET_GROWTH
+  return tuple(sizes) + (capacity,)
+
+
+def _resize_slots(x, capacity: int, axes: int, identity: bool = False):
+  """x [C, …] ([C, C] for axes=2) cut or padded to `capacity` slots; padding is 0, or
+  the identity's for a factor (whose unused block is the identity already)."""
+  c = x.shape[0]
+  if capacity <= c:
+    return x[:capacity, :capacity] if axes == 2 else x[:capacity]
+  if identity:
+    return jnp.eye(capacity, dtype=x.dtype).at[:c, :c].set(x)
+  return jnp.zeros((capacity,) * axes + x.shape[axes:], x.dtype).at[(slice(0, c),) * axes].set(x)
+
+
+def resize_state(state: KernelState, capacity: int) -> KernelState:
+  """The state (or its `policy_part`) at `capacity` slots: exact while the dictionary
+  fits (its used slots are the prefix; unused slots hold α = 0, zero Gram rows and
+  columns and the factor's identity), so the learner at that capacity continues it.
+  The [1]-shaped placeholders of a `policy_part` stay as they are."""
+  c = state.alpha.shape[0]
+
+  def slots(x, axes, identity=False):
+    return _resize_slots(x, capacity, axes, identity) if x.shape[0] == c else x
+
+  d = state.dictionary
+  dictionary = d._replace(points=slots(d.points, 1), mask=slots(d.mask, 1), chol=slots(d.chol, 2, identity=True))
+  return KernelState(dictionary=dictionary, alpha=slots(state.alpha, 1), offset=state.offset,
+                     action_weights=slots(state.action_weights, 1), gram=slots(state.gram, 2),
+                     feature_sum=slots(state.feature_sum, 1))
+
+
+def embed_state(full: KernelState, part: KernelState) -> KernelState:
+  """`full` with its first slots overwritten by `part`'s (a `resize_state` of it that
+  may have grown within its capacity): exact while `full`'s other slots are unused, and
+  written in place where `full` is not needed after (no new [C, C] buffers)."""
+  c = part.alpha.shape[0]
+
+  def put(x, y, axes):
+    if x.shape == y.shape:
+      return y
+    return x.at[:c, :c].set(y) if axes == 2 else x.at[:c].set(y)
+
+  d, p = full.dictionary, part.dictionary
+  dictionary = p._replace(points=put(d.points, p.points, 1), mask=put(d.mask, p.mask, 1),
+                          chol=put(d.chol, p.chol, 2))
+  return KernelState(dictionary=dictionary, alpha=put(full.alpha, part.alpha, 1), offset=part.offset,
+                     action_weights=put(full.action_weights, part.action_weights, 1),
+                     gram=put(full.gram, part.gram, 2), feature_sum=put(full.feature_sum, part.feature_sum, 1))
+
+
+def slots_used(state: KernelState):
+  """int32 [] the dictionary's size."""
+  return state.dictionary.size
+
+
+def overflowed(state: KernelState, new_state: KernelState):
+  """bool []: the fit refused an entry for want of a slot (`KernelDictionary.full` was set)."""
+  return new_state.dictionary.full & ~state.dictionary.full
+
+
 def policy_part(state: KernelState) -> KernelState:
   """The part of a kernel learner's state that `preferences` reads: the dictionary's points
   and mask, the cached α·k_a and the prior; the [C, C] Gram and factor become [1, 1]."""
@@ -600,5 +685,12 @@ def kernel_learner(spec: EnvSpec, config: KernelConfig, *, target: Target, updat
   fields = ("gamma", "sigma", "tol", "state_bandwidth", "action_bandwidth")
   fields += ("eta",) if target == "dpp" else ()
   fields += ("beta",) if update == "iterative" else ()
+  ladder = capacity_ladder(config)
+  plan = None
+  if len(ladder) > 1:
+    unbucketed = functools.partial(kernel_learner, spec, target=target, update=update, name=name)
+    plan = CapacityPlan(ladder=ladder, resize=resize_state, embed=embed_state, size=slots_used, overflowed=overflowed,
+                        at_capacity=lambda c: unbucketed(dataclasses.replace(config, capacity=c, buckets=0)))
   return Learner(name=name, init=functools.partial(init, ks), preferences=functools.partial(preferences, ks),
-                 fit=functools.partial(fit, ks), config=config, snapshot=policy_part, hparam_fields=fields)
+                 fit=functools.partial(fit, ks), config=config, snapshot=policy_part, hparam_fields=fields,
+                 capacity=plan)
