@@ -14,6 +14,7 @@ A second table compares Ψ(s, every action) by the state×action factorisation
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import time
 
@@ -35,13 +36,16 @@ from dpp_jax.results import device_name  # noqa: E402
 import dataclasses  # noqa: E402
 
 
-def bench_train(dof: int, batch: int, iterations: int | None, kinematics: str, capacity: int | None):
+def bench_train(dof: int, batch: int, iterations: int | None, kinematics: str, capacity: int | None,
+                buckets: int | None = None):
   preset = thesis_preset(dof)
   cfg = preset.train if iterations is None else dataclasses.replace(preset.train, iterations=iterations)
   env = envs_mjx.make_env("reacher", dof=dof, kinematics=kinematics)
   learner_kw = dict(preset.learner)
   if capacity:
     learner_kw["capacity"] = capacity
+  if buckets is not None:
+    learner_kw["buckets"] = buckets
   learner = kdpp(env.spec, **learner_kw)
   sweep = make_sweep(preset.hparams, seeds=range(batch))
   _, metrics, seconds = timed_sweep(make_train(env, learner, cfg), sweep)
@@ -50,7 +54,7 @@ def bench_train(dof: int, batch: int, iterations: int | None, kinematics: str, c
   size = np.asarray(metrics["dictionary_size"])[:, -1]
   return dict(
     dof=dof, batch=batch, iterations=cfg.iterations, rollouts=cfg.rollouts, steps=cfg.steps,
-    capacity=learner.config.capacity, kinematics=kinematics, compile_s=compile_s, run_s=run_s,
+    capacity=learner.config.capacity, buckets=learner.config.buckets, kinematics=kinematics, compile_s=compile_s, run_s=run_s,
     s_per_iteration=run_s / cfg.iterations, samples_per_s=samples / run_s,
     dict_size_mean=float(size.mean()), dict_full=int(np.asarray(metrics["dictionary_full"]).any(axis=1).sum()),
     success_ever=float(np.asarray(metrics["success"]).any(axis=1).mean()),
@@ -109,12 +113,19 @@ def bench_preferences(num_states: int, capacity: int, dof: int, repeats: int = 5
               speedup=out["naive"] / out["factorised"], max_abs_diff=err, max_abs_value=scale)
 
 
+def _ints(text: str) -> list:
+  """'256,1024' -> [256, 1024]; '' -> [None] (the preset's value)."""
+  return [int(v) for v in text.split(",") if v] or [None]
+
+
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--dofs", default="2,5,10")
   p.add_argument("--batch", default="1,100")
   p.add_argument("--iterations", type=int, default=None, help="override T (default: the thesis's 50)")
-  p.add_argument("--capacity", type=int, default=None)
+  p.add_argument("--capacity", default="", help="dictionary capacities C, e.g. 256,1024,4096 (default: the preset's)")
+  p.add_argument("--buckets", default="", help="KernelConfig.buckets values, e.g. 0,256 (0: every fit at the "
+                 "full capacity; default: the library's)")
   p.add_argument("--kinematics", default="mjx")
   p.add_argument("--pref-states", type=int, default=10000)
   p.add_argument("--pref-capacity", default="1024,4096")
@@ -124,18 +135,19 @@ def main(argv=None):
   device = device_name()
   print(f"device: {device}; jax {jax.__version__}")
   rows = []
-  header = f"{'dof':>4} {'B':>4} {'T':>3} {'C':>5} {'compile s':>10} {'run s':>9} {'s/iter':>8} {'samples/s':>11} {'dict':>7} {'full':>4} {'succ':>5}"
+  header = f"{'dof':>4} {'B':>4} {'T':>3} {'C':>5} {'bkt':>4} {'compile s':>10} {'run s':>9} {'s/iter':>8} {'samples/s':>11} {'dict':>7} {'full':>4} {'succ':>5}"
   print(header, flush=True)
   for dof in [int(d) for d in args.dofs.split(",") if d]:  # --dofs '' skips the training rows
-    for batch in map(int, args.batch.split(",")):
-      r = bench_train(dof, batch, args.iterations, args.kinematics, args.capacity)
+    for batch, capacity, buckets in itertools.product(map(int, args.batch.split(",")), _ints(args.capacity),
+                                                      _ints(args.buckets)):
+      r = bench_train(dof, batch, args.iterations, args.kinematics, capacity, buckets)
       rows.append(r)
-      print(f"{dof:>4} {batch:>4} {r['iterations']:>3} {r['capacity']:>5} {r['compile_s']:>10.2f} {r['run_s']:>9.2f} "
+      print(f"{dof:>4} {batch:>4} {r['iterations']:>3} {r['capacity']:>5} {r['buckets']:>4} {r['compile_s']:>10.2f} {r['run_s']:>9.2f} "
             f"{r['s_per_iteration']:>8.3f} {r['samples_per_s']:>11.0f} {r['dict_size_mean']:>7.1f} {r['dict_full']:>4} {r['success_ever']:>5.2f}", flush=True)
   prefs = []
   print(f"\nPsi(s, all actions), {args.pref_states} states: factorised vs naive")
   print(f"{'dof':>4} {'A':>4} {'C':>5} {'factorised s':>13} {'naive s':>9} {'speed-up':>9} {'max|diff|':>10} {'max|Ψ|':>9}")
-  for cap in map(int, args.pref_capacity.split(",")):
+  for cap in [int(c) for c in args.pref_capacity.split(",") if c]:  # '' skips the comparison
     for dof in map(int, args.pref_dofs.split(",")):
       r = bench_preferences(args.pref_states, cap, dof)
       prefs.append(r)
