@@ -401,13 +401,15 @@ def accumulate_chunk(ks: KernelSpec, grown: KernelState, k_a, rows: Transitions,
   y = one_step_targets(ks, all_values(grown, ks_tm1), rows.action, rows.reward, f_t, hp)
   phi = ks_tm1 * k_a[:, rows.action].T  # [B, C] φ(x_n) = k_s(s_n, D_s)·k_a(a_n, D_a)
   phi_w = phi * valid[:, None]
+  # Sums over samples of a vector times φ are written vᵀΦ: XLA's CPU backend compiles Φᵀv of
+  # a [B, C] Φ to a naive loop over the transpose, 10–30× slower here (docs/benchmarks.md).
   if ks.lstd:
     greedy = jnp.argmax(f_t, axis=1)  # π_k(s'_n), ties to the lowest index
     phi_next = ks_t * k_a[:, greedy].T
     sums = sums._replace(cross=sums.cross + jnp.matmul(phi_w.T, phi_next, precision=HIGHEST),
-                         phi_r=sums.phi_r + jnp.matmul(phi_w.T, rows.reward, precision=HIGHEST))
+                         phi_r=sums.phi_r + jnp.matmul(rows.reward * valid, phi, precision=HIGHEST))
   else:
-    sums = sums._replace(phi_y=sums.phi_y + jnp.matmul(phi_w.T, y, precision=HIGHEST))
+    sums = sums._replace(phi_y=sums.phi_y + jnp.matmul(y * valid, phi, precision=HIGHEST))
   if not ks.incremental:
     sums = sums._replace(gram=sums.gram + jnp.matmul(phi_w.T, phi, precision=HIGHEST),
                          phi_sum=sums.phi_sum + jnp.sum(phi_w, axis=0))
