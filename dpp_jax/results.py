@@ -122,6 +122,23 @@ def retention_diagnostics(metrics: Mapping[str, np.ndarray], success_threshold: 
   return out
 
 
+def final_cycle(obs, max_period: int = 4, atol: float = 1e-5) -> int:
+  """The period p <= `max_period` of the cycle a deterministic greedy rollout ends in (its
+  last observation equals the one p steps before, and so on over 2p steps), 0 if none.
+
+  A greedy policy on deterministic dynamics that revisits a state repeats itself from
+  there: period 1 is standing still, 2 a dither between two states (a move and its
+  reverse). `obs` [J, d] (or [..., J, d]: the leading axes are runs)."""
+  obs = np.asarray(obs, np.float64)
+  if obs.ndim > 2:
+    return np.array([final_cycle(o, max_period, atol) for o in obs.reshape((-1,) + obs.shape[-2:])]
+                    ).reshape(obs.shape[:-2])
+  for p in range(1, max_period + 1):
+    if obs.shape[0] >= 2 * p + 1 and np.allclose(obs[-1 - p:], obs[-1 - 2 * p:-p], atol=atol, rtol=0):
+      return p
+  return 0
+
+
 def summarise_grid(metrics: Mapping[str, np.ndarray], sweep) -> list[dict]:
   """`summarise_runs` per grid point of a `Sweep` (runs r // S), each row with its
   ``grid`` values, the runs that needed solve jitter and the success at the last

@@ -54,3 +54,19 @@ def test_retention_diagnostics_by_hand():
   # Lost: (0,3) r=-3 near, (0,4) r=-40 gross, (2,1) r=-2 near.
   assert d["lost_near_miss_share"] == 2 / 3 and d["lost_reward_median"] == -3
   assert d["added_when_lost"] == (3 + 3 + 1) / 3 and d["added_when_kept"] == 0
+
+
+def test_final_cycle_finds_the_period_a_greedy_rollout_ends_in():
+  from dpp_jax.results import final_cycle
+
+  walk = np.arange(10.0)[:, None] * np.array([[1.0, 0.0]])  # a straight path: no cycle
+  assert final_cycle(walk) == 0
+  still = np.concatenate([walk, np.repeat(walk[-1:], 3, axis=0)])  # stops
+  assert final_cycle(still) == 1
+  dither = np.concatenate([walk, np.tile(walk[-2:], (3, 1))])  # a move and its reverse
+  assert final_cycle(dither) == 2
+  assert final_cycle(dither[:-1]) == 2  # either phase
+  three = np.concatenate([walk, np.tile(walk[-3:], (2, 1)), walk[-3:-2]])
+  assert final_cycle(three) == 3
+  assert final_cycle(np.concatenate([walk, walk[-2:-1], walk[-1:]])) == 0  # one revisit is not a cycle yet
+  np.testing.assert_array_equal(final_cycle(np.stack([walk, still[-10:], dither[-10:]])), [0, 1, 2])
