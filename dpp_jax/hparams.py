@@ -59,7 +59,8 @@ class HParams(NamedTuple):
     eta_explore: η_explore ≥ 0, inverse temperature of soft-max exploration
       (eqs. 3.26, 5.9); 0 explores uniformly.
     gamma: discount γ ∈ (0, 1).
-    sigma: ridge regulariser σ ≥ 0; the fit uses σ²·N·I (Alg. 4 line 13).
+    sigma: ridge regulariser σ ≥ 0; the fit uses σ²·N·I (Alg. 4 line 13) or σ²·I
+      (eqs. 5.1–5.3), as the learner's configuration says (`KernelConfig.regularizer`).
     tol: ALD threshold TOL > 0 for the kernel dictionary (eq. 5.8).
     state_bandwidth: Gaussian kernel bandwidth ρ > 0 on the scaled state (scalar or
       [d_s]).

@@ -20,7 +20,8 @@ the action value Q for "greedy"; `Learner.preferences` returns it either way.
 
 One iteration k (`fit`), given the buffer of N reused samples and the iteration's new
 batch. φ_n ∈ R^C are the kernel features of x_n = (s_n, a_n) on the grown dictionary, Φ
-stacks them [N, C]; λ = σ²·N and P = I (``ridge="feature"``) or K_DD (``"sor"``):
+stacks them [N, C]; λ = σ²·N or σ² (`KernelConfig.regularizer`) and P = I
+(``ridge="feature"``) or K_DD (``"sor"``):
   1. grow D with the new samples whose ALD score δ* exceeds TOL; new entries start with
      α = 0 (§5.1.4), so f_k is unchanged by the growth;
   2. one-step targets of the previous iterate over all reused samples:
@@ -63,8 +64,9 @@ From the thesis's text to the code, and what was a choice:
   - Choice: the policy KLSPI and KLSPE evaluate is the greedy policy of the previous
     iterate (off-policy, as in LSPI), not the soft-max exploration policy that made the
     samples, and KLSPE is LSPE(0) (one-step targets) — the thesis gives no λ.
-  - Choice: the regulariser is Alg. 4's σ²·N on the same matrix form (`ridge`) for all
-    three; for LSTD-Q it is added to the non-symmetric Φᵀ(Φ − γΦ'_π), solved by LU.
+  - Choice: the regulariser is Alg. 4's σ²·N or eqs. 5.1–5.3's σ² (`regularizer`; the
+    `thesis` preset takes σ², the reading study's choice) on the same matrix form
+    (`ridge`) for all three; for LSTD-Q it is added to the non-symmetric Φᵀ(Φ − γΦ'_π), solved by LU.
   - Choice: the prior b is a statistic of the one-step targets y for all three. For
     LSTD-Q it is held fixed while α solves the fixed point, hence the (1 − γ)·b in its
     right-hand side; for "iterative" it is damped like α.
