@@ -27,7 +27,7 @@ from dpp_jax.learners import make_learner  # noqa: E402
 from dpp_jax.presets import get_preset  # noqa: E402
 from dpp_jax.results import final_cycle  # noqa: E402
 from dpp_jax.sweep import make_sweep, run_sweep  # noqa: E402
-from dpp_jax.train import greedy_test, make_loop, make_train, rollout  # noqa: E402
+from dpp_jax.train import make_loop, make_train, rollout, test_score  # noqa: E402
 
 
 def main(argv=None):
@@ -53,7 +53,7 @@ def main(argv=None):
   def final_test(learner_state, hparams):
     traj, _ = rollout(loop.env, loop.eval_params, lambda obs: learner.preferences(learner_state, hparams, obs),
                       jax.random.PRNGKey(0), loop.config.steps, greedy=True)
-    return traj, greedy_test(loop, learner_state, hparams, jax.random.PRNGKey(0))
+    return traj, test_score(traj.reward, loop.env.spec.test_metric)  # greedy_test's score, one rollout
 
   traj, score = jax.device_get(jax.jit(jax.vmap(final_test))(states.learner_state, sweep.hparams))
   success = np.asarray(metrics["success"], bool)
