@@ -136,7 +136,7 @@ def help_epilog() -> str:
   from dpp_jax.presets import ENV_PRESETS
 
   families = {
-    "kernel dictionary (--capacity, --buckets, --ridge, --prior, --regularizer)": learner_registry.KERNEL_ALGOS,
+    "kernel dictionary (--capacity, --buckets, --ridge, --prior, --regularizer, --ridge-centre)": learner_registry.KERNEL_ALGOS,
     "RBF grid (--rbf-per-dim, --solver; ludpp/lulspi: --nearest, --active-capacity)": learner_registry.GRID_ALGOS,
     "neural (--learning-rate)": tuple(a for a in learner_registry.LEARNERS
                                       if a not in learner_registry.KERNEL_ALGOS + learner_registry.GRID_ALGOS),
@@ -193,12 +193,15 @@ def build_parser() -> argparse.ArgumentParser:
   for flag, field in HPARAM_FLAGS.items():
     p.add_argument(f"--{flag}", type=_float_list, help=f"{field} (comma-separated list sweeps)")
   p.add_argument("--capacity", type=int, help="kernel dictionary capacity C")
-  p.add_argument("--buckets", type=int, help="kernel learners: smallest capacity bucket (default 256; 0 runs every "
-                 "iteration at C): the loop works at 256, 1024, … slots while the dictionary fits")
+  p.add_argument("--buckets", type=int, help="kernel learners: smallest capacity bucket (default 1024; 0 runs every "
+                 "iteration at C): the loop works at B, 4B, … slots while the dictionary fits; each "
+                 "bucket is one more copy of the iteration to compile")
   p.add_argument("--ridge", choices=["feature", "sor"], help="KDPP ridge form")
   p.add_argument("--prior", choices=["zero", "mean", "min"], help="kernel learners: the value of Ψ away from data")
   p.add_argument("--regularizer", choices=["sigma2_n", "sigma2"],
                  help="kernel learners: ridge scale σ²·N (Alg. 4 line 13) or σ² (eqs. 5.1-5.3)")
+  p.add_argument("--ridge-centre", choices=["zero", "previous"],
+                 help="kernel learners: the ridge pulls α to 0 (eqs. 5.1-5.3) or to the previous iterate's α")
   p.add_argument("--stop-at-success", action="store_true",
                  help="the thesis's protocol: a run keeps its state from its first successful test on")
   p.add_argument("--keep-best", action="store_true",
@@ -242,9 +245,9 @@ def build_env(args):
 def learner_options(args, env, preset, train_cfg) -> dict:
   """The static learner configuration from the preset and the flags of the algorithm's family."""
   if args.algo not in learner_registry.KERNEL_ALGOS:
-    for flag in ("capacity", "buckets", "ridge", "prior", "regularizer"):
+    for flag in ("capacity", "buckets", "ridge", "prior", "regularizer", "ridge_centre"):
       if getattr(args, flag) is not None:
-        raise ValueError(f"--{flag} applies to the kernel learners ({', '.join(learner_registry.KERNEL_ALGOS)}), "
+        raise ValueError(f"--{flag.replace('_', '-')} applies to the kernel learners ({', '.join(learner_registry.KERNEL_ALGOS)}), "
                          f"not to {args.algo}")
   if args.algo in learner_registry.GRID_ALGOS:
     from dpp_jax.features import default_grid
@@ -260,7 +263,7 @@ def learner_options(args, env, preset, train_cfg) -> dict:
   if args.algo in ("deep_dpp", "deep_fqi"):
     return {}  # the MLP's static defaults (learners/deep.py); its step size is --learning-rate
   options = dict(preset.learner)
-  for name in ("capacity", "buckets", "ridge", "prior", "regularizer"):
+  for name in ("capacity", "buckets", "ridge", "prior", "regularizer", "ridge_centre"):
     if getattr(args, name) is not None:
       options[name] = getattr(args, name)
   return options

@@ -132,7 +132,7 @@ def dpp_targets(psi_s, psi_next, actions, rewards, gamma, eta):
 
 
 def fit_on_dictionary(points, prev_points, prev_alpha, prev_offset, obs, actions, rewards, next_obs, obs_scale,
-                      table, hp, prior="zero", regularizer="sigma2"):
+                      table, hp, prior="zero", regularizer="sigma2", ridge_centre="zero"):
   """Steps 2–4 of one KDPP iteration on a given (grown) dictionary `points`.
 
   2. targets y = OΨ_k over all N reused samples, Ψ_k the previous iterate (its own
@@ -140,7 +140,8 @@ def fit_on_dictionary(points, prev_points, prev_alpha, prev_offset, obs, actions
      the prior b = 0, mean y or min y;
   3. α* = (ΦᵀΦ + λI)⁻¹ Φᵀ(y − b) (eqs. 3.23, 5.3–5.7, ridge = "feature"), Φ [N, C'] built
      from scratch, λ = σ² ("sigma2", eqs. 5.1–5.3) or σ²N ("sigma2_n", Alg. 4 line 13),
-     solved by Cholesky;
+     solved by Cholesky; with ridge_centre = "previous" the ridge is λ‖α − α_k‖² (α_k
+     padded with 0 for the new entries): Φᵀ(y − b) + λα_k on the right;
   4. one-shot: α_{k+1} = α*, b_{k+1} = b.
 
   Returns:
@@ -157,12 +158,15 @@ def fit_on_dictionary(points, prev_points, prev_alpha, prev_offset, obs, actions
   phi = features(kernel_inputs(obs, actions, obs_scale, table), points, s.shape[1], rho_s, rho_a)
   a = phi.T @ phi
   a[np.diag_indices_from(a)] += lam
-  alpha = sla.cho_solve(sla.cho_factor(a, lower=True, check_finite=False), phi.T @ (y - b), check_finite=False)
+  rhs = phi.T @ (y - b)
+  if ridge_centre == "previous":
+    rhs[:prev_alpha.shape[0]] += lam * prev_alpha
+  alpha = sla.cho_solve(sla.cho_factor(a, lower=True, check_finite=False), rhs, check_finite=False)
   return dict(alpha=alpha, offset=b, y=y)
 
 
 def numpy_fit(prev_points, prev_alpha, prev_offset, obs, actions, rewards, next_obs, batch_size, obs_scale, table,
-              hp, capacity, prior="zero", regularizer="sigma2"):
+              hp, capacity, prior="zero", regularizer="sigma2", ridge_centre="zero"):
   """One KDPP iteration k (`dpp_jax.learners.kernel.fit`'s equations) in float64.
 
   `obs`, `actions`, `rewards`, `next_obs` are the N reused samples (valid rows only, in
@@ -181,7 +185,7 @@ def numpy_fit(prev_points, prev_alpha, prev_offset, obs, actions, rewards, next_
   points, added, full = ald_grow(prev_points, candidates, hp["tol"], rho, capacity)
   t1 = time.perf_counter()
   out = fit_on_dictionary(points, prev_points, prev_alpha, prev_offset, obs, actions, rewards, next_obs, obs_scale,
-                          table, hp, prior, regularizer)
+                          table, hp, prior, regularizer, ridge_centre)
   return dict(out, points=points, added=added, full=full, ald_s=t1 - t0, solve_s=time.perf_counter() - t1)
 
 

@@ -50,6 +50,7 @@ def main(argv=None):
   p.add_argument("--angles", default="absolute", help="comma list of relative, absolute")
   p.add_argument("--regularizer", default="sigma2_n", help="comma list of sigma2_n, sigma2")
   p.add_argument("--prior", default=None, help="comma list of zero, mean, min (default: the preset's)")
+  p.add_argument("--ridge-centre", default="zero", help="comma list of zero, previous (KernelConfig.ridge_centre)")
   p.add_argument("--preset", default="thesis")
   p.add_argument("--capacity", type=int, default=None, help="dictionary capacity (default: the preset's)")
   p.add_argument("--kinematics", default="analytic")
@@ -75,12 +76,12 @@ def main(argv=None):
 
   grid = {f: getattr(args, f) for f in HPARAM_FLAGS.values() if getattr(args, f) is not None}
   statics = itertools.product(args.algos.split(","), map(int, args.dofs.split(",")), args.angles.split(","),
-                              args.regularizer.split(","), (args.prior or "").split(","))
-  for algo, dof, angles, regularizer, prior in statics:
+                              args.regularizer.split(","), (args.prior or "").split(","), args.ridge_centre.split(","))
+  for algo, dof, angles, regularizer, prior, centre in statics:
     preset = get_preset(args.preset, dof)
     cfg = dataclasses.replace(preset.train, iterations=args.iterations or preset.train.iterations,
                               stop_at_success=args.stop_at_success)
-    options = dict(preset.learner, regularizer=regularizer)
+    options = dict(preset.learner, regularizer=regularizer, ridge_centre=centre)
     if prior:
       options["prior"] = prior
     if args.capacity:
@@ -99,13 +100,13 @@ def main(argv=None):
     rows = [dict(static, **row) for row in summarise_grid(metrics, sweep)]
     if args.save_metrics:
       os.makedirs(args.save_metrics, exist_ok=True)
-      name = f"{algo}_{dof}_{angles}_{regularizer}_{options['prior']}_s{args.seed_offset}{'_x64' if args.x64 else ''}.npz"
+      name = f"{algo}_{dof}_{angles}_{regularizer}_{options['prior']}{'_prev' if centre == 'previous' else ''}_s{args.seed_offset}{'_x64' if args.x64 else ''}.npz"
       np.savez_compressed(os.path.join(args.save_metrics, name), seeds=np.asarray(sweep.seeds),
                           grid=json.dumps(sweep.grid), **{k: np.asarray(v) for k, v in metrics.items()})
     with open(args.json, "a") as f:
       for row in rows:
         f.write(json.dumps(row) + "\n")
-    print(f"# {algo} n={dof} {angles} {regularizer} prior={options['prior']}: {sweep.size} runs, {seconds:.0f} s",
+    print(f"# {algo} n={dof} {angles} {regularizer} prior={options['prior']} centre={centre}: {sweep.size} runs, {seconds:.0f} s",
           file=sys.stderr, flush=True)
     for row in rows:
       print(_format(row), flush=True)
@@ -113,7 +114,7 @@ def main(argv=None):
 
 # "–" in a grid column: the preset's value (thesis: TOL 0.025, 0.05 from 20 DOF; η_explore 0.01).
 TABLE_COLUMNS = (("algo", "algo"), ("n", "dof"), ("angles", "angles"), ("λ", "regularizer"), ("prior", "prior"),
-                 ("ρ_a", "grid.action_bandwidth"), ("TOL", "grid.tol"), ("η_x", "grid.eta_explore"),
+                 ("centre", "ridge_centre"), ("ρ_a", "grid.action_bandwidth"), ("TOL", "grid.tol"), ("η_x", "grid.eta_explore"),
                  ("C", "capacity"), ("dtype", "dtype"), ("seeds", "seed_offset"), ("runs", "runs"),
                  ("success ever", "success_ever"), ("success final", "success_final"),
                  ("first", "first_success_mean"), ("dict", "dict_final_mean"), ("full", "dictionary_full_runs"),

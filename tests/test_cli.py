@@ -229,13 +229,14 @@ def test_keeping_options_and_the_reading_flags_reach_the_run(tmp_path, capsys):
   code = cli.main([
     "--dof", "2", "--angles", "absolute", "--kinematics", "analytic", "--preset", "thesis", "--iterations", "3",
     "--rollouts", "2", "--steps", "10", "--seeds", "2", "--capacity", "64", "--keep-best", "--stop-at-success",
-    "--out", str(out),
+    "--ridge-centre", "previous", "--out", str(out),
   ])
   assert code == 0
   assert "best-policy snapshot" in capsys.readouterr().out
   summary = json.loads((out / "summary.json").read_text())
   assert summary["train_config"]["keep_best"] and summary["train_config"]["stop_at_success"]
   assert summary["learner_config"]["regularizer"] == "sigma2"  # the thesis preset's reading
+  assert summary["learner_config"]["ridge_centre"] == "previous"
   with open(out / "metrics.csv") as f:
     rows = list(csv.DictReader(f))
   assert {"best_test_reward", "best_success", "stopped", "solve_jitter"} <= set(rows[0])
@@ -245,3 +246,5 @@ def test_keeping_options_and_the_reading_flags_reach_the_run(tmp_path, capsys):
 def test_kernel_flags_are_refused_for_other_learners(capsys):
   assert cli.main(["--algo", "sadpp", "--dof", "2", "--regularizer", "sigma2"]) == 2
   assert "--regularizer applies to the kernel learners" in capsys.readouterr().err
+  assert cli.main(["--algo", "sadpp", "--dof", "2", "--ridge-centre", "previous"]) == 2
+  assert "--ridge-centre applies to the kernel learners" in capsys.readouterr().err

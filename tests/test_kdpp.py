@@ -89,3 +89,12 @@ def test_incremental_gram_equals_full_recomputation(x64, window):
   np.testing.assert_allclose(s_inc.learner_state.gram, s_full.learner_state.gram, rtol=1e-10, atol=1e-10)
   np.testing.assert_allclose(s_inc.learner_state.alpha, s_full.learner_state.alpha, rtol=1e-7, atol=1e-7)
   np.testing.assert_allclose(m_inc["test_reward"], m_full["test_reward"], rtol=1e-9)
+
+
+@pytest.mark.parametrize("field,value", [("ridge_centre", "prev"), ("regularizer", "sigma"), ("prior", "max"),
+                                         ("ridge", "full"), ("gram", "none")])
+def test_unknown_kernel_options_are_refused_naming_the_field(field, value):
+  from dpp_jax.learners.kernel import KernelConfig
+
+  with pytest.raises(ValueError, match=f"{field} must be"):
+    KernelConfig(**{field: value})

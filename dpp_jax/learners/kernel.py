@@ -37,7 +37,9 @@ stacks them [N, C]; λ = σ²·N or σ² (`KernelConfig.regularizer`) and P = I
        equation of π_k, Φᵀ(b + Φα − r − γ(b + Φ'_π α)) = −λPα:
          α* = (Φᵀ(Φ − γΦ'_π) + λP)⁻¹ Φᵀ(r − (1 − γ) b),
        Φ'_π [N, C] the features of (s'_n, π_k(s'_n)). "dpp" needs no fixed-point solve:
-       OΨ_k depends on the previous iterate only, so its projected equation is the regression;
+       OΨ_k depends on the previous iterate only, so its projected equation is the regression.
+       With ``ridge_centre="previous"`` the ridge term is λ(α − α_k)ᵀP(α − α_k): λPα_k is
+       added to either right-hand side;
   4. the update: "one_shot": α_{k+1} = α*, b_{k+1} = b. "iterative":
          α_{k+1} = α_k + β(α* − α_k),   b_{k+1} = b_k + β(b − b_k),
      which is the thesis's θ_new = θ_old + β A⁻¹B with A = ΦᵀΦ + λP and
@@ -136,6 +138,15 @@ class KernelConfig:
       reused samples they differ by a factor N (λ = 250 against 0.01), which is the
       difference between a fit shrunk to the prior and a near-interpolation
       (docs/results.md, the reading study).
+    ridge_centre: what the ridge term pulls α towards. ``"zero"``: λ·αᵀPα, as eqs.
+      3.23 and 5.1–5.3 print it: every refit shrinks the whole accumulated Ψ_k (whose
+      action gaps grow ~k-fold) towards the prior where the samples do not pin it down.
+      ``"previous"``: λ·(α − α_k)ᵀP(α − α_k), a proximal ridge: the solve becomes
+      (A + λP)α = B + λPα_k, and for "dpp" it is the ridge fit of the increment
+      OΨ_k − Ψ_k added to Ψ_k, so each iteration's fit error is an error of that
+      iteration's increment — the ε_k of approximate DPP's error propagation (§3.2),
+      which DPP averages — rather than of the whole Ψ_{k+1}. Not in the thesis (a
+      library option; docs/results.md measures it).
     buckets: the smallest capacity bucket (0: none). The training loop (`train.loop_run`)
       runs the iterations at capacity c = buckets·4^k (`capacity_ladder`) while every
       run's dictionary fits in c (under `jax.vmap`, the batch's largest); an iteration
@@ -146,7 +157,11 @@ class KernelConfig:
       one program. Exact up to float rounding: the unused slots are exactly zero (the
       identity in the factor), so the iteration at c is the one at C on the used block
       (`resize_state`). Each bucket is one more copy of the iteration in the compiled
-      program. `fit` itself always works at the capacity it was built for.
+      program, so the default (1024) buckets only the n ≥ 20 presets' C = 4096 (ladder
+      1024, 4096): at C = 1024 a 256 bucket saves ~0.08 s per iteration and run at 2 DOF
+      (docs/benchmarks.md) and costs a second copy to compile (33 → 147 s for the README's
+      main job), which pays only for long or wide sweeps (``buckets=256``). `fit` itself
+      always works at the capacity it was built for.
   """
 
   capacity: int = 1024
@@ -155,7 +170,8 @@ class KernelConfig:
   gram_window: int = 64
   prior: Literal["zero", "mean", "min"] = "mean"
   regularizer: Literal["sigma2_n", "sigma2"] = "sigma2_n"
-  buckets: int = 256
+  ridge_centre: Literal["zero", "previous"] = "zero"
+  buckets: int = 1024
 
   def __post_init__(self):
     check_positive_int("capacity", self.capacity)
@@ -170,6 +186,8 @@ class KernelConfig:
       raise ValueError(f"ridge must be 'feature' or 'sor', got {self.ridge!r}")
     if self.regularizer not in ("sigma2_n", "sigma2"):
       raise ValueError(f"regularizer must be 'sigma2_n' or 'sigma2', got {self.regularizer!r}")
+    if self.ridge_centre not in ("zero", "previous"):
+      raise ValueError(f"ridge_centre must be 'zero' or 'previous', got {self.ridge_centre!r}")
 
 
 class KernelState(NamedTuple):
@@ -519,17 +537,24 @@ def regularizer(ks: KernelSpec, sums: _Sums, hp: HParams):
   return hp.sigma**2 * (sums.count if ks.config.regularizer == "sigma2_n" else 1.0)
 
 
-def solve(ks: KernelSpec, gram, phi_sum, sums: _Sums, offset, dictionary: KernelDictionary, hp: HParams) -> Solution:
+def solve(ks: KernelSpec, gram, phi_sum, sums: _Sums, offset, dictionary: KernelDictionary, hp: HParams,
+          alpha_previous=None) -> Solution:
   """Step 3: α* of the regression or of LSTD-Q (module docstring), one masked solve with
-  P = I or K_DD (`KernelConfig.ridge`)."""
+  P = I or K_DD (`KernelConfig.ridge`), the ridge centred at 0 or at the previous
+  iterate's α_k (`KernelConfig.ridge_centre`; `alpha_previous`, 0 on new entries)."""
   reg = regularizer(ks, sums, hp)
   penalty = None
   if ks.config.ridge == "sor":
     penalty = jnp.matmul(dictionary.chol, dictionary.chol.T, precision=HIGHEST)
   if ks.lstd:
     rhs = sums.phi_r - (1 - hp.gamma) * offset * phi_sum
+  else:
+    rhs = sums.phi_y - offset * phi_sum  # Φᵀ(y − b) = Φᵀy − b·Φᵀ1
+  if ks.config.ridge_centre == "previous":  # argmin ‖…‖² + λ(α − α_k)ᵀP(α − α_k): B + λPα_k
+    pull = alpha_previous if penalty is None else jnp.matmul(penalty, alpha_previous, precision=HIGHEST)
+    rhs = rhs + reg * pull
+  if ks.lstd:
     return masked_solve(gram - hp.gamma * sums.cross, rhs, dictionary.mask, reg, penalty=penalty, symmetric=False)
-  rhs = sums.phi_y - offset * phi_sum  # Φᵀ(y − b) = Φᵀy − b·Φᵀ1
   return masked_solve(gram, rhs, dictionary.mask, reg, penalty=penalty)
 
 
@@ -573,7 +598,7 @@ def fit(ks: KernelSpec, state: KernelState, buffer: Buffer, batch: Transitions, 
   else:
     gram, phi_sum = sums.gram, sums.phi_sum
   offset = prior(ks, sums)
-  solution = solve(ks, gram, phi_sum, sums, offset, dictionary, hparams)
+  solution = solve(ks, gram, phi_sum, sums, offset, dictionary, hparams, alpha_previous=state.alpha)
   alpha, offset = update(ks, state, solution.x, offset, hparams)
   # NaN/overflow guard: keep the previous (finite) weights and raise the flag.
   finite = jnp.all(jnp.isfinite(alpha)) & jnp.isfinite(offset) & jnp.all(jnp.isfinite(gram))
