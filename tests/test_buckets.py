@@ -24,8 +24,8 @@ def test_capacity_ladder():
   assert capacity_ladder(KernelConfig(capacity=1000, buckets=256)) == (256, 1000)
   assert capacity_ladder(KernelConfig(capacity=256, buckets=256)) == (256,)
   assert capacity_ladder(KernelConfig(capacity=4096, buckets=0)) == (4096,)
-  assert kdpp(LineWorld().spec, capacity=256).capacity is None  # one bucket: no plan
-  assert kdpp(LineWorld().spec, capacity=1024).capacity.ladder == (256, 1024)
+  assert kdpp(LineWorld().spec, capacity=1024).capacity is None  # the default 1024: one bucket, no plan
+  assert kdpp(LineWorld().spec, capacity=4096).capacity.ladder == (1024, 4096)
 
 
 @pytest.mark.parametrize("buckets", [-1, 1.5, True, "256"])
