@@ -15,6 +15,14 @@ if "DPP_JAX_COMPILATION_CACHE" not in os.environ:
 
   os.environ["DPP_JAX_COMPILATION_CACHE"] = tempfile.mkdtemp(prefix="dpp-jax-xla-cache-")
 
+# The suite is compile-bound: it compiles with XLA's CPU backend at LLVM -O0 (~40 % less
+# compile time per test, measured on tests/test_buckets.py), which changes how fast the
+# code runs, not what it computes (no fast-math at any level). Subprocesses (dpp-train,
+# the notebooks' kernels) inherit it. DPP_JAX_TEST_XLA_OPT=3 tests at the default level.
+_OPT = os.environ.get("DPP_JAX_TEST_XLA_OPT", "0")
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level={_OPT}".strip()
+
 from dpp_jax.xla_flags import configure_cpu  # noqa: E402
 
 configure_cpu()

@@ -42,7 +42,9 @@ def study():
 def small_run(study, tmp_path_factory):
   """(output dir, returned summary, JSON as written) of one --small run."""
   out = tmp_path_factory.mktemp("cap")
-  argv = ["--small", "--out", str(out)] + ([] if HAVE_SKLEARN else ["--tsne-points", "0"])
+  # The touch variant only: the no-touch one is the same code on a 24-D env, another ~90 s
+  # of MJX tracing and compilation (its env and meta: test_no_touch_meta_rebuilds_the_24_d_env).
+  argv = ["--small", "--variants", "touch", "--out", str(out)] + ([] if HAVE_SKLEARN else ["--tsne-points", "0"])
   # Module-scoped fixtures run outside conftest's per-test strict promotion: enter it here.
   with jax.numpy_dtype_promotion("strict"), jax.numpy_rank_promotion("raise"):
     summary = study["main"](argv)
@@ -51,8 +53,8 @@ def small_run(study, tmp_path_factory):
 
 def test_small_run_writes_one_row_per_variant_with_curves_of_length_T(small_run):
   out, summary, written = small_run
-  assert [r["variant"] for r in written["rows"]] == ["touch", "notouch"]
-  assert [r["obs_size"] for r in written["rows"]] == [32, 24]
+  assert [r["variant"] for r in written["rows"]] == ["touch"]
+  assert [r["obs_size"] for r in written["rows"]] == [32]
   for row in written["rows"]:
     assert (row["reps"], row["iterations"], row["rollouts"], row["steps"]) == (REPS, ITERATIONS, ROLLOUTS, STEPS)
     assert row["capacity"] == ITERATIONS * ROLLOUTS * STEPS  # default: T·I·J, never full
@@ -98,7 +100,15 @@ def test_tsne_map_of_the_touch_states(small_run):
   assert len(tsne["final_policy"]["rotation_deg"]) == STEPS + 1
 
 
-@pytest.mark.parametrize("variant, obs_size", [("touch", 32), ("notouch", 24)])
+def test_no_touch_meta_rebuilds_the_24_d_env(study):
+  env, params = env_from_meta({"env": {"name": "bottle_cap"}, "extra": dict(variant="notouch", touch=False,
+                                                                          reward_scale=2.0, touch_scale=1.0)})
+  assert not env.touch and env.spec.obs_size == 24 and float(params.reward_scale) == 2.0
+  env, _ = env_from_meta({"env": {"name": "bottle_cap"}, "extra": dict(variant="touch", touch=True)})
+  assert env.touch and env.spec.obs_size == 32
+
+
+@pytest.mark.parametrize("variant, obs_size", [("touch", 32)])
 def test_saved_policy_restores_with_its_metrics(small_run, variant, obs_size):
   out, _, written = small_run
   row = next(r for r in written["rows"] if r["variant"] == variant)
