@@ -10,6 +10,10 @@ were chosen on:
   # 2. report on seeds 10-14 at the same T, I, J for all three learners, with the settings
   #    that were best on seeds 0-3 (success ever, then success at the last iteration)
   python scripts/deep_dpp_study.py compare --dofs 5,10 --learning-rate deep_dpp=3e-3,deep_fqi=1e-3 --out docs/results/deep/compare
+  # 3. the bottle cap with touch (32-D, 625 actions; §5.3.1's T = 10, I = 10, J = 50) on the
+  #    seeds 5-9 that KDPP's cap search held out (docs/results_hand.md), η = η_explore = 10
+  #    as found for KDPP there; the deep settings are step 1's, unchanged
+  python scripts/deep_dpp_study.py cap --seeds 5-9 --out docs/results/deep/cap
 
 Every cell is one vmapped call over seeds (and learning rates); the wall time per
 iteration is the compiled call's time (compilation apart) divided by T, for the whole
@@ -57,10 +61,10 @@ def _floats(text):
   return [float(v) for v in text.split(",") if v]
 
 
-def run_cell(env, learner, train_cfg, base, seeds, grid=None):
+def run_cell(env, learner, train_cfg, base, seeds, grid=None, env_params=None):
   """One compiled, vmapped call over seeds (x grid). Returns (metrics [B, T], sweep, seconds)."""
   sweep = make_sweep(base, seeds, grid)
-  _, metrics, seconds = timed_sweep(make_train(env, learner, train_cfg), sweep)
+  _, metrics, seconds = timed_sweep(make_train(env, learner, train_cfg, env_params), sweep)
   return metrics, sweep, seconds
 
 
@@ -202,6 +206,51 @@ def compare(args):
     write_json(os.path.join(args.out, "compare.json"), dict(command="compare", device=device_name(), rows=rows))
 
 
+def cap_study(args):
+  """The deep learners on the bottle cap with touch, beside KDPP's row of the same seeds."""
+  from dpp_jax.env import StepOnce
+  from dpp_jax.studies import cap
+  from dpp_jax.train import TrainConfig
+  from envs_mjx.hand_tasks import cap_params, task_env
+
+  os.makedirs(args.out, exist_ok=True)
+  seeds = _ints(args.seeds)
+  env = StepOnce(task_env("cap", touch=True))
+  params = cap_params(env, 1.0, 1.0)
+  cfg = TrainConfig(iterations=args.iterations, rollouts=10, steps=50)
+  base = cap.study_hparams("default", eta=args.eta, eta_explore=args.eta, state_bandwidth=2.0)
+  rows, all_metrics, labels = [], {}, []
+  _print_header()
+  for algo in args.algos.split(","):
+    if algo == "kdpp":  # the searched cap setting (docs/results_hand.md): default preset, ρ_s = 2, C = T·I·J
+      learner, hp = kdpp(env.spec, **cap.learner_settings("default", cfg)), base
+    else:
+      rate = dict(pair.split("=") for pair in args.learning_rate.split(","))[algo]
+      make = {"deep_dpp": deep_dpp, "deep_fqi": deep_fqi}[algo]
+      learner, hp = make(env.spec, steps=args.deep_steps), base._replace(learning_rate=float(rate))
+    metrics, _, seconds = run_cell(env, learner, cfg, hp, seeds, env_params=params)
+    rotation = cap.rotation_degrees(metrics["test_reward"], 1.0)
+    row = _row(f"cap touch {algo}", metrics, None, seconds, cfg.iterations, algo=algo, seeds=seeds,
+               iterations=cfg.iterations, rollouts=cfg.rollouts, steps=cfg.steps,
+               hparams={k: float(v) for k, v in hp._asdict().items()}, config=dataclasses.asdict(learner.config),
+               rotation_final_deg=rotation[:, -1].tolist(), rotation_best_deg=rotation.max(axis=1).tolist(),
+               curves={"rotation_deg_mean": rotation.mean(axis=0).tolist(),
+                       **{k: np.median(np.asarray(metrics[k], np.float64), axis=0).tolist()
+                          for k in ("success", *DIAGNOSTICS) if k in metrics}})
+    rows.append(row)
+    _print_row(row)
+    print(f"   rotation at T per seed: {', '.join(f'{r:.0f}' for r in rotation[:, -1])} deg; "
+          f"best: {', '.join(f'{r:.0f}' for r in rotation.max(axis=1))} deg", flush=True)
+    for k in ("test_reward", "success"):
+      all_metrics.setdefault(k, []).append(np.asarray(metrics[k]))
+    labels += [algo] * len(seeds)
+    write_json(os.path.join(args.out, "cap.json"), dict(command="cap", device=device_name(), rows=rows))
+  stacked = {k: np.concatenate(v) for k, v in all_metrics.items()}
+  plot_learning_curves(os.path.join(args.out, "cap_touch.png"), stacked, labels,
+                       title=f"bottle cap with touch, seeds {args.seeds}, T={cfg.iterations}",
+                       success_threshold=env.spec.success_threshold)
+
+
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   sub = p.add_subparsers(dest="command", required=True)
@@ -222,8 +271,16 @@ def main(argv=None):
                  help="per deep learner, ALGO=RATE,... (default: the tuned ones, docs/deep_dpp.md)")
   c.add_argument("--deep-steps", type=int, default=1000, help="optimiser steps per iteration of the deep learners")
   c.add_argument("--out", default="docs/results/deep/compare")
+  k = sub.add_parser("cap", help="the bottle cap with touch: the deep learners (and kdpp if asked)")
+  k.add_argument("--seeds", default="5-9")
+  k.add_argument("--iterations", type=int, default=10)
+  k.add_argument("--algos", default="deep_dpp,deep_fqi")
+  k.add_argument("--eta", type=float, default=10.0, help="η = η_explore (KDPP's cap search: 10)")
+  k.add_argument("--learning-rate", default="deep_dpp=3e-3,deep_fqi=1e-3")
+  k.add_argument("--deep-steps", type=int, default=1000)
+  k.add_argument("--out", default="docs/results/deep/cap")
   args = p.parse_args(argv)
-  {"tune": tune, "compare": compare}[args.command](args)
+  {"tune": tune, "compare": compare, "cap": cap_study}[args.command](args)
 
 
 if __name__ == "__main__":
