@@ -14,6 +14,8 @@ were chosen on:
   #    seeds 5-9 that KDPP's cap search held out (docs/results_hand.md), η = η_explore = 10
   #    as found for KDPP there; the deep settings are step 1's, unchanged
   python scripts/deep_dpp_study.py cap --seeds 5-9 --out docs/results/deep/cap
+  # 4. speed and memory at n = 40 (the thesis's I = 10, J = 100): 1 and 100 vmapped runs
+  python scripts/deep_dpp_study.py bench --dof 40 --batch 1,100 --iterations 2 --json docs/results/deep/bench_cpu.json
 
 Every cell is one vmapped call over seeds (and learning rates); the wall time per
 iteration is the compiled call's time (compilation apart) divided by T, for the whole
@@ -26,6 +28,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import time
 
 from dpp_jax.xla_flags import configure_cpu
 
@@ -251,6 +254,45 @@ def cap_study(args):
                        success_threshold=env.spec.success_threshold)
 
 
+def bench(args):
+  """Seconds per iteration, samples per second and XLA's memory figures per run, at one n."""
+  import jax
+
+  env = _env(args.dof)
+  preset = get_preset("thesis", args.dof)
+  cfg = dataclasses.replace(preset.train, iterations=args.iterations)
+  rows = []
+  print(f"{'learner':>9} {'B':>4} {'compile s':>9} {'s/iter':>8} {'samples/s':>10} {'MB/run':>8}  (n={args.dof}, "
+        f"T={cfg.iterations}, I={cfg.rollouts}, J={cfg.steps}, {device_name()})", flush=True)
+  for algo in args.algos.split(","):
+    if algo == "kdpp":
+      learner, hp = kdpp(env.spec, **preset.learner), preset.hparams
+    else:
+      make = {"deep_dpp": deep_dpp, "deep_fqi": deep_fqi}[algo]
+      learner, hp = make(env.spec, steps=args.deep_steps), preset.hparams._replace(learning_rate=3e-3)
+    train = make_train(env, learner, cfg)
+    for batch in _ints(args.batch):
+      sweep = make_sweep(hp, range(batch))
+      start = time.perf_counter()
+      compiled = jax.jit(jax.vmap(train)).lower(sweep.keys, sweep.hparams).compile()
+      compile_s = time.perf_counter() - start
+      memory = compiled.memory_analysis()
+      total = sum(getattr(memory, f, 0) for f in ("argument_size_in_bytes", "output_size_in_bytes",
+                                                  "temp_size_in_bytes")) if memory is not None else float("nan")
+      start = time.perf_counter()
+      jax.block_until_ready(compiled(sweep.keys, sweep.hparams))
+      run_s = time.perf_counter() - start
+      row = dict(algo=algo, dof=args.dof, batch=batch, iterations=cfg.iterations, rollouts=cfg.rollouts,
+                 steps=cfg.steps, compile_s=compile_s, run_s=run_s, s_per_iteration=run_s / cfg.iterations,
+                 samples_per_s=batch * cfg.iterations * cfg.samples_per_iteration / run_s,
+                 bytes_per_run=total / batch, device=device_name(), config=dataclasses.asdict(learner.config))
+      rows.append(row)
+      print(f"{algo:>9} {batch:>4} {compile_s:>9.1f} {row['s_per_iteration']:>8.2f} {row['samples_per_s']:>10.0f} "
+            f"{row['bytes_per_run'] / 2**20:>8.1f}", flush=True)
+      if args.json:
+        write_json(args.json, dict(command="bench", rows=rows))
+
+
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   sub = p.add_subparsers(dest="command", required=True)
@@ -279,8 +321,15 @@ def main(argv=None):
   k.add_argument("--learning-rate", default="deep_dpp=3e-3,deep_fqi=1e-3")
   k.add_argument("--deep-steps", type=int, default=1000)
   k.add_argument("--out", default="docs/results/deep/cap")
+  b = sub.add_parser("bench", help="seconds per iteration and memory per run, deep_dpp beside kdpp")
+  b.add_argument("--dof", type=int, default=40)
+  b.add_argument("--batch", default="1,100")
+  b.add_argument("--iterations", type=int, default=2)
+  b.add_argument("--algos", default="deep_dpp,kdpp")
+  b.add_argument("--deep-steps", type=int, default=1000)
+  b.add_argument("--json", help="write the rows here")
   args = p.parse_args(argv)
-  {"tune": tune, "compare": compare, "cap": cap_study}[args.command](args)
+  {"tune": tune, "compare": compare, "cap": cap_study, "bench": bench}[args.command](args)
 
 
 if __name__ == "__main__":

@@ -15,14 +15,6 @@ if "DPP_JAX_COMPILATION_CACHE" not in os.environ:
 
   os.environ["DPP_JAX_COMPILATION_CACHE"] = tempfile.mkdtemp(prefix="dpp-jax-xla-cache-")
 
-# The suite is compile-bound: it compiles with XLA's CPU backend at LLVM -O0 (~40 % less
-# compile time per test, measured on tests/test_buckets.py), which changes how fast the
-# code runs, not what it computes (no fast-math at any level). Subprocesses (dpp-train,
-# the notebooks' kernels) inherit it. DPP_JAX_TEST_XLA_OPT=3 tests at the default level.
-_OPT = os.environ.get("DPP_JAX_TEST_XLA_OPT", "0")
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-  os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level={_OPT}".strip()
-
 from dpp_jax.xla_flags import configure_cpu  # noqa: E402
 
 configure_cpu()
@@ -41,3 +33,19 @@ def _strict_promotion():
 def x64():
   with jax.enable_x64(True):
     yield
+
+
+def pytest_sessionfinish(session, exitstatus):
+  """On an xdist worker, free the compiled programs and arrays before it reports back.
+
+  After a worker's last report the controller gives its execution 5 s, then sends it
+  SIGINT (execnet's `_terminate_execution`). Freeing hundreds of executables and their
+  buffers at exit could take longer, and the interrupt then landed in a weakref or JAX gc
+  callback and printed a KeyboardInterrupt traceback after the green summary. This hook
+  runs inside xdist's wrapper, before the worker's "workerfinished" is sent."""
+  del exitstatus
+  if hasattr(session.config, "workerinput"):
+    import gc
+
+    jax.clear_caches()
+    gc.collect()
