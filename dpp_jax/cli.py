@@ -242,10 +242,14 @@ def build_env(args):
   return envs_mjx.make_env(args.env)
 
 
+# The kernel learners' static options that flags of the same names (dashed) override.
+KERNEL_OPTIONS = ("capacity", "buckets", "ridge", "prior", "regularizer", "ridge_centre")
+
+
 def learner_options(args, env, preset, train_cfg) -> dict:
   """The static learner configuration from the preset and the flags of the algorithm's family."""
   if args.algo not in learner_registry.KERNEL_ALGOS:
-    for flag in ("capacity", "buckets", "ridge", "prior", "regularizer", "ridge_centre"):
+    for flag in KERNEL_OPTIONS:
       if getattr(args, flag) is not None:
         raise ValueError(f"--{flag.replace('_', '-')} applies to the kernel learners ({', '.join(learner_registry.KERNEL_ALGOS)}), "
                          f"not to {args.algo}")
@@ -263,7 +267,7 @@ def learner_options(args, env, preset, train_cfg) -> dict:
   if args.algo in ("deep_dpp", "deep_fqi"):
     return {}  # the MLP's static defaults (learners/deep.py); its step size is --learning-rate
   options = dict(preset.learner)
-  for name in ("capacity", "buckets", "ridge", "prior", "regularizer", "ridge_centre"):
+  for name in KERNEL_OPTIONS:
     if getattr(args, name) is not None:
       options[name] = getattr(args, name)
   return options
