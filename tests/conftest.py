@@ -8,16 +8,31 @@ Reference tests that need float64 use the `x64` fixture (jax.enable_x64 context)
 import os
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
-# dpp-train's persistent compilation cache (tests call cli.main): one fresh directory per
-# test process, never the user's ~/.cache, so no run depends on an earlier one.
-if "DPP_JAX_COMPILATION_CACHE" not in os.environ:
+# One persistent compilation cache for the whole test session, shared by the xdist workers
+# (they inherit this environment) and never the user's ~/.cache, so no run depends on an
+# earlier one. Tests build the same programs from fresh closures (make_train per test), so
+# JAX's in-memory cache misses; the on-disk one keys on the program's HLO and hits: 15-20 %
+# less test time (docs/benchmarks.md, "The test suite's time"). Loading an executable gives
+# the same machine code as compiling it, so the bit-exactness tests are unaffected.
+_OWN_CACHE = "DPP_JAX_COMPILATION_CACHE" not in os.environ
+if _OWN_CACHE:
   import tempfile
 
   os.environ["DPP_JAX_COMPILATION_CACHE"] = tempfile.mkdtemp(prefix="dpp-jax-xla-cache-")
 
-from dpp_jax.xla_flags import configure_cpu  # noqa: E402
+# The tests compile at LLVM -O1 (`DPP_JAX_TEST_OPT_LEVEL`, default 1; 2 is XLA's default,
+# what users run): half the compile time, which is most of the suite's time, at the same run
+# time on these small programs (docs/benchmarks.md, "The test suite's time"). Every
+# numerical test holds at both levels; two that compare *different* programs to the bit
+# compare them to rounding instead (at -O2 they are bit-identical). -O0 breaks more.
+_OPT_LEVEL = os.environ.get("DPP_JAX_TEST_OPT_LEVEL", "1")
+if _OPT_LEVEL != "2" and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level={_OPT_LEVEL}".strip()
+
+from dpp_jax.xla_flags import configure_cpu, enable_compilation_cache  # noqa: E402
 
 configure_cpu()
+enable_compilation_cache(os.environ["DPP_JAX_COMPILATION_CACHE"])
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -49,3 +64,34 @@ def pytest_sessionfinish(session, exitstatus):
 
     jax.clear_caches()
     gc.collect()
+
+
+def pytest_unconfigure(config):
+  """The controller (or a run without xdist) removes the session's compilation cache."""
+  if _OWN_CACHE and not hasattr(config, "workerinput"):
+    import shutil
+
+    shutil.rmtree(os.environ["DPP_JAX_COMPILATION_CACHE"], ignore_errors=True)
+
+
+# `DPP_JAX_COMPILE_REPORT=FILE`: append one line per test, "<compiles> <compile s> <test id>",
+# to find tests whose time is many small (eager) compilations rather than one program.
+_REPORT = os.environ.get("DPP_JAX_COMPILE_REPORT")
+if _REPORT:
+  from jax import monitoring as _monitoring
+
+  _compiles = [0, 0.0]
+
+  def _on_duration(event, duration, **kwargs):
+    if event == "/jax/core/compile/backend_compile_duration":
+      _compiles[0] += 1
+      _compiles[1] += duration
+
+  _monitoring.register_event_duration_secs_listener(_on_duration)
+
+  @pytest.fixture(autouse=True)
+  def _compile_report(request):
+    _compiles[:] = [0, 0.0]
+    yield
+    with open(_REPORT, "a") as f:
+      f.write(f"{_compiles[0]} {_compiles[1]:.1f} {request.node.nodeid}\n")

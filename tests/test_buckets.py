@@ -100,9 +100,19 @@ def test_chunks_and_a_resumed_large_state(x64):
   state, m1 = run(state, hp, 4)
   assert int(state.learner_state.dictionary.size) >= 8  # the second chunk cannot use bucket 8
   state, m2 = run(state, hp, 2)
-  jax.tree.map(np.testing.assert_array_equal, state, whole)
+  # Two different programs (4 + 2 iterations with a bucket switch, against 6 in one scan):
+  # integers exact, floats to float64 rounding. At LLVM -O2 they are bit-identical; at the
+  # tests' -O1 a Gram entry differs in its last bit. A wrong bucket would differ by far more.
+  def same(x, y, err_msg=""):
+    x, y = np.asarray(x), np.asarray(y)
+    if np.issubdtype(x.dtype, np.floating):
+      np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-14, err_msg=err_msg)
+    else:
+      np.testing.assert_array_equal(x, y, err_msg=err_msg)
+
+  jax.tree.map(same, state, whole)
   for key in m_whole:
-    np.testing.assert_array_equal(np.concatenate([m1[key], m2[key]]), m_whole[key], err_msg=key)
+    same(np.concatenate([m1[key], m2[key]]), m_whole[key], err_msg=key)
 
 
 def test_small_buckets_never_read_the_unused_slots():

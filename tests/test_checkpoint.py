@@ -183,8 +183,10 @@ def test_a_checkpoint_of_an_older_version_restores_and_continues_exactly(tmp_pat
     np.testing.assert_allclose(got[:, 2:], want[:, 2:], rtol=1e-4, atol=1e-5, err_msg=name)
   old = {name: result.metrics[name][:, :2] for name in ("quarantined", "invalid_hparams", "solve_jitter")}
   assert not old["quarantined"].any() and not old["invalid_hparams"].any() and np.isnan(old["solve_jitter"]).all()
+  # The saved iterations came from another program on another CPU: equal to float32 rounding
+  # (~10 ulp of a Bellman error; the tests compile at LLVM -O1, the saved part was -O2).
   for name in ("test_reward", "dictionary_size", "nan", "bellman_error", "explore_reward"):
-    np.testing.assert_allclose(result.metrics[name][:, :2], straight.metrics[name][:, :2], rtol=1e-6, err_msg=name)
+    np.testing.assert_allclose(result.metrics[name][:, :2], straight.metrics[name][:, :2], rtol=1e-5, err_msg=name)
 
 
 def test_an_older_buffer_holding_nan_is_quarantined_on_restore(tmp_path):

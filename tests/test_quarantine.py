@@ -171,14 +171,16 @@ def test_quarantined_rows_are_no_dictionary_or_active_set_candidates(bad_field):
   poisoned, clean = _far_batch(bad_field)
   hp = HP.as_arrays()
   kernel = kdpp(SPEC, capacity=32, gram="full")
-  got, _ = kernel.fit(kernel.init(None, hp), buffer_add(buffer_init(12, 1), poisoned), poisoned, hp)
-  want, _ = kernel.fit(kernel.init(None, hp), buffer_add(buffer_init(12, 1), clean), clean, hp)
+  # Jitted: one compile per learner for both batches (eagerly, each op of the fit compiles
+  # on its own, ~80 s of the suite).
+  fit = jax.jit(lambda b: kernel.fit(kernel.init(None, hp), buffer_add(buffer_init(12, 1), b), b, hp)[0])
+  got, want = fit(poisoned), fit(clean)
   assert int(got.dictionary.size) == int(want.dictionary.size) > 0
   np.testing.assert_array_equal(got.dictionary.points, want.dictionary.points)
   assert np.asarray(got.dictionary.points)[: int(got.dictionary.size), 0].max() < -0.5 / 0.2  # nothing near s = 0
   local = ludpp(SPEC, grid=GRID, num_nearest=2, capacity=32)
-  got, m = local.fit(local.init(None, hp), buffer_add(buffer_init(12, 1), poisoned), poisoned, hp)
-  want, _ = local.fit(local.init(None, hp), buffer_add(buffer_init(12, 1), clean), clean, hp)
+  fit = jax.jit(lambda b: local.fit(local.init(None, hp), buffer_add(buffer_init(12, 1), b), b, hp))
+  (got, m), (want, _) = fit(poisoned), fit(clean)
   assert int(got.active.size) == int(want.active.size) > 0 and not bool(m["nan"])
   np.testing.assert_array_equal(got.active.index, want.active.index)
 
