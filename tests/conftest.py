@@ -38,6 +38,23 @@ import jax  # noqa: E402
 import pytest  # noqa: E402
 
 
+SLOW = os.environ.get("DPP_JAX_SLOW_TESTS") == "1"
+
+
+def pytest_collection_modifyitems(config, items):
+  """Tests marked `slow` (the study scripts' end-to-end runs, the notebooks' executions,
+  rendering: 15-20 minutes of this 2-core CPU between them) run only with
+  ``DPP_JAX_SLOW_TESTS=1``. The quick tier, what CI runs, keeps every operator's test
+  against its reference; README "Tests" gives both commands and their times."""
+  del config
+  if SLOW:
+    return
+  skip = pytest.mark.skip(reason="slow tier: DPP_JAX_SLOW_TESTS=1 runs it")
+  for item in items:
+    if "slow" in item.keywords:
+      item.add_marker(skip)
+
+
 @pytest.fixture(autouse=True)
 def _strict_promotion():
   with jax.numpy_dtype_promotion("strict"), jax.numpy_rank_promotion("raise"):

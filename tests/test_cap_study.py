@@ -29,6 +29,9 @@ from envs_mjx.hand_tasks import env_from_meta
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(ROOT, "scripts", "cap_study.py")
 HAVE_SKLEARN = importlib.util.find_spec("sklearn") is not None
+# The study script on the MJX cap (~220 s, most of it compiling the cap); the env itself is
+# tested in the quick tier (tests/test_bottle_cap.py, tests/test_reacher.py).
+pytestmark = pytest.mark.slow
 REPS, ITERATIONS, ROLLOUTS, STEPS = 2, 2, 2, 8  # the script's --small sizes
 
 

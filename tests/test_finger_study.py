@@ -20,6 +20,7 @@ def run(*args):
   return subprocess.run([sys.executable, SCRIPT, *args], capture_output=True, text=True, timeout=600, cwd=ROOT)
 
 
+@pytest.mark.slow  # ~100 s; the dual on the thesis's 531 441-RBF grid: tests/test_linear.py
 def test_sadpp_dual_on_the_full_hand_grid_updates_every_rbf(tmp_path):
   proc = run("--algo", "sadpp-dual", *TINY, "--out", str(tmp_path))
   assert proc.returncode == 0, proc.stderr[-3000:]

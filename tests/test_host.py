@@ -93,7 +93,9 @@ def test_host_loop_equals_the_compiled_loop(line):
     got, want = np.asarray(metrics[name], np.float64), np.asarray(ref[name], np.float64)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5, err_msg=name)
   for got, want in zip(jax.tree.leaves(state), jax.tree.leaves(ref_state)):
-    np.testing.assert_allclose(np.asarray(got, np.float64), np.asarray(want, np.float64), rtol=1e-5, atol=1e-5)
+    # Two programs (per-step host calls against one scan): to float32 rounding, which at the
+    # tests' LLVM -O1 reaches 2e-5 of a fitted weight; the actions taken must be identical.
+    np.testing.assert_allclose(np.asarray(got, np.float64), np.asarray(want, np.float64), rtol=1e-4, atol=1e-5)
   np.testing.assert_array_equal(state.buffer.data.action, ref_state.buffer.data.action)
   assert metrics["success"][-1]  # and it learned the task
   assert [(k, i) for k, i, _ in seen] == [(k, k + 1) for k in range(CFG.iterations)]

@@ -60,6 +60,7 @@ def test_active_capacity_and_algorithm_names():
   assert active_capacity(531441, 500, 1000, 32768) == 32768  # the cap
 
 
+@pytest.mark.slow  # ~50 s of the study script; the learners: tests/test_linear.py
 def test_fig3_2_small_runs(tmp_path):
   """`linear_study.py fig3_2 --small` end to end: one row per (algorithm, rollout length),
   the curves, the value and policy maps of Figs. 3.3–3.4."""

@@ -75,6 +75,7 @@ def test_notebook_outputs_are_current(path):
   assert "checks passed" in last, f"{path.name}: the last cell's stored output: {last!r}"
 
 
+@pytest.mark.slow  # 25-120 s each; the staleness check above is in the quick tier
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
 def test_notebook_executes(path):
   run_id = uuid.uuid4().hex

@@ -139,6 +139,7 @@ def test_checkpoint_policy_picks_a_run_of_its_task(tmp_path):
     render.checkpoint_policy("finger", str(ck), run=2)
 
 
+@pytest.mark.slow  # a MuJoCo render subprocess that compiles an MJX hand
 def test_cap_random_policy_renders(gl, tmp_path):
   proc = run_script(gl, "--task", "cap", "--policy", "random", *TINY, "--out", str(tmp_path))
   assert proc.returncode == 0, proc.stderr[-3000:]
@@ -146,6 +147,7 @@ def test_cap_random_policy_renders(gl, tmp_path):
   assert summary["policy"] == "random" and summary["env"] == "bottle_cap"
 
 
+@pytest.mark.slow  # a MuJoCo render subprocess that compiles an MJX hand
 def test_finger_greedy_policy_from_a_batched_checkpoint_renders(gl, tmp_path):
   ck = tmp_path / "ck"
   save_untrained_checkpoint(ck)
