@@ -279,16 +279,22 @@ def bench(args):
       memory = compiled.memory_analysis()
       total = sum(getattr(memory, f, 0) for f in ("argument_size_in_bytes", "output_size_in_bytes",
                                                   "temp_size_in_bytes")) if memory is not None else float("nan")
-      start = time.perf_counter()
-      jax.block_until_ready(compiled(sweep.keys, sweep.hparams))
-      run_s = time.perf_counter() - start
+      # XLA's figure before running: a program that would not fit the memory is reported, not run.
+      fits = not total > args.max_run_gb * 2**30
+      run_s = float("nan")
+      if fits:
+        start = time.perf_counter()
+        jax.block_until_ready(compiled(sweep.keys, sweep.hparams))
+        run_s = time.perf_counter() - start
       row = dict(algo=algo, dof=args.dof, batch=batch, iterations=cfg.iterations, rollouts=cfg.rollouts,
                  steps=cfg.steps, compile_s=compile_s, run_s=run_s, s_per_iteration=run_s / cfg.iterations,
                  samples_per_s=batch * cfg.iterations * cfg.samples_per_iteration / run_s,
-                 bytes_per_run=total / batch, device=device_name(), config=dataclasses.asdict(learner.config))
+                 bytes_per_run=total / batch, ran=fits, device=device_name(),
+                 config=dataclasses.asdict(learner.config))
       rows.append(row)
       print(f"{algo:>9} {batch:>4} {compile_s:>9.1f} {row['s_per_iteration']:>8.2f} {row['samples_per_s']:>10.0f} "
-            f"{row['bytes_per_run'] / 2**20:>8.1f}", flush=True)
+            f"{row['bytes_per_run'] / 2**20:>8.1f}" + ("" if fits else f"  (not run: {total / 2**30:.1f} GB > "
+                                                            f"--max-run-gb {args.max_run_gb})"), flush=True)
       if args.json:
         write_json(args.json, dict(command="bench", rows=rows))
 
@@ -327,6 +333,8 @@ def main(argv=None):
   b.add_argument("--iterations", type=int, default=2)
   b.add_argument("--algos", default="deep_dpp,kdpp")
   b.add_argument("--deep-steps", type=int, default=1000)
+  b.add_argument("--max-run-gb", type=float, default=16.0,
+                 help="compile, but do not run, a program whose XLA memory figure exceeds this (GB)")
   b.add_argument("--json", help="write the rows here")
   args = p.parse_args(argv)
   {"tune": tune, "compare": compare, "cap": cap_study, "bench": bench}[args.command](args)
