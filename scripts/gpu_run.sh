@@ -7,6 +7,8 @@
 # MuJoCo: carry the wheels (see gpu_session.sh for the pip download line) in .whl.
 #
 # What is still to run, one device call (<= 600 s) per line, most valuable first (docs/gpu.md):
+#   READING_DOFS=20 READING_SEEDS=25 bash scripts/gpu_run.sh reading_kdpp   # issue 15; 200 runs at 20 DOF need
+#       107 GiB (session 13, out of an H100's memory): 25 seeds x 2 action widths = 50 runs fit
 #   CAP_TUNED_S=200 bash scripts/gpu_run.sh ch5_20_kdpp bench_pref finger cap_tuned   # issue 2; hand timings
 #   bash scripts/gpu_run.sh ch5_20_rest                         # KLSPE, KLSPI at 20 DOF × 100
 #   SEEDS=50 bash scripts/gpu_run.sh ch5_40_klspi               # then SEED_OFFSET=50; likewise klspe;
