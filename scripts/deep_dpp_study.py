@@ -132,7 +132,10 @@ def plot_diagnostics(path, rows, dof):
 
 
 def _env(dof):
-  return envs_mjx.make_env("reacher", dof=dof, angles="absolute", kinematics="analytic")
+  # Absolute angles at n < 20 (the 2-DOF target needs them); relative from 20 on, where no
+  # 100-step rollout can succeed with absolute ones (envs_mjx.reacher.success_step_bound).
+  angles = "relative" if dof >= 20 else "absolute"
+  return envs_mjx.make_env("reacher", dof=dof, angles=angles, kinematics="analytic")
 
 
 def _train_cfg(dof, iterations):
