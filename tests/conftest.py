@@ -23,8 +23,9 @@ if _OWN_CACHE:
 # The tests compile at LLVM -O1 (`DPP_JAX_TEST_OPT_LEVEL`, default 1; 2 is XLA's default,
 # what users run): half the compile time, which is most of the suite's time, at the same run
 # time on these small programs (docs/benchmarks.md, "The test suite's time"). Every
-# numerical test holds at both levels; two that compare *different* programs to the bit
-# compare them to rounding instead (at -O2 they are bit-identical). -O0 breaks more.
+# numerical test holds at both levels; three that compared *different* programs to the bit
+# or to float32 noise compare them to rounding instead (at -O2 the bucketed chunked run is
+# bit-identical to one call). -O0 breaks more.
 _OPT_LEVEL = os.environ.get("DPP_JAX_TEST_OPT_LEVEL", "1")
 if _OPT_LEVEL != "2" and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
   os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level={_OPT_LEVEL}".strip()
