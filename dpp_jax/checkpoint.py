@@ -79,6 +79,9 @@ _ADDED_METRICS = {  # metric -> its value in the iterations saved before it exis
   "quarantined": 0,  # dpp_jax.buffer's quarantine: no sample was left out then
   "invalid_hparams": 0,  # the traced check: the values were validated before the run
   "solve_jitter": float("nan"),  # the kernel learners' jitter: not recorded then
+  "target_min": float("nan"),  # the targets' range (train.target_divergence): not recorded then
+  "target_max": float("nan"),
+  "diverged": False,
 }
 
 

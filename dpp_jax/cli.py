@@ -46,7 +46,7 @@ from dpp_jax.progress import LinePrinter, ProgressBar, wants_bar  # noqa: E402
 from dpp_jax.resources import check_run_fits  # noqa: E402
 from dpp_jax.results import metrics_rows, plot_learning_curves, write_csv, write_json  # noqa: E402
 from dpp_jax.sweep import SEED_LIMIT, make_sweep  # noqa: E402
-from dpp_jax.train import TrainConfig, make_trainer  # noqa: E402
+from dpp_jax.train import DIVERGENCE_FACTOR, TrainConfig, make_trainer  # noqa: E402
 
 HPARAM_FLAGS = {
   "eta": "eta",
@@ -385,6 +385,7 @@ def _summary(args, run: _Run, metrics, seconds, checkpointer, resumed) -> dict:
     "first_success_iteration_mean": float(first[ever].mean()) if ever.any() else None,
     "final_test_reward_mean": float(np.asarray(metrics["test_reward"])[:, -1].mean()),
     "nan_runs": int(np.asarray(metrics["nan"], bool).any(axis=1).sum()),
+    "diverged_runs": int(np.asarray(metrics["diverged"], bool).any(axis=1).sum()) if "diverged" in metrics else 0,
     "iterations_done": int(seconds.shape[0]),
     "checkpoint_dir": None if checkpointer is None else checkpointer.directory,
     "resumed_from": None if resumed is None else resumed.step,
@@ -426,6 +427,10 @@ def _report(args, run: _Run, summary: dict, stopped) -> int:
   if summary.get("active_set_full_runs"):
     print(f"dpp-train: warning: the active set filled up (--active-capacity {capacity}) in "
           f"{summary['active_set_full_runs']} run(s); later RBFs were not activated", file=sys.stderr)
+  if summary.get("diverged_runs"):
+    print(f"dpp-train: warning: the regression targets diverged in {summary['diverged_runs']} run(s): they left "
+          f"{DIVERGENCE_FACTOR:g}× the range the recursion can produce (the 'diverged' column of metrics.csv; "
+          f"dpp_jax.train.target_divergence)", file=sys.stderr)
   if stopped is not None:
     print(f"dpp-train: error: {stopped}", file=sys.stderr)
   if summary["nan_runs"]:

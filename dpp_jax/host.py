@@ -74,7 +74,7 @@ from dpp_jax.buffer import Transitions, buffer_add, newest_rows
 from dpp_jax.env import EnvSpec
 from dpp_jax.hparams import HParams, hparams_violations, validate_hparams
 from dpp_jax.learners.base import Learner
-from dpp_jax.train import TrainConfig, TrainState, batch_metrics, exploration_logits, initial_state
+from dpp_jax.train import TrainConfig, TrainState, batch_metrics, exploration_logits, initial_state, target_divergence
 
 Callback = Callable[[int, TrainState, dict], Any]
 
@@ -229,11 +229,11 @@ def host_fit(learner: Learner, state: TrainState, hparams: HParams, batch: Trans
   buffer append and ``learner.fit``. Returns the state with `next_key` and the iteration
   count + 1, and the learner's metrics plus ``explore_reward`` (the mean reward of the
   batch's valid rows), ``quarantined`` (its non-finite rows, left out of the fit) — both
-  `dpp_jax.train.batch_metrics` — and ``invalid_hparams`` (the same flag as the compiled
+  `dpp_jax.train.batch_metrics` —, ``diverged`` (`dpp_jax.train.target_divergence`) and ``invalid_hparams`` (the same flag as the compiled
   loop's)."""
   buffer = buffer_add(state.buffer, batch)
   learner_state, fit_metrics = learner.fit(state.learner_state, buffer, batch, hparams)
-  metrics = dict(fit_metrics)
+  metrics = dict(fit_metrics, diverged=target_divergence(learner, fit_metrics, buffer, hparams, state.iteration))
   metrics.update(batch_metrics(batch, *newest_rows(buffer, batch.action.shape[0])))
   metrics["invalid_hparams"] = hparams_violations(hparams)
   return TrainState(learner_state, buffer, next_key, state.iteration + 1), metrics

@@ -29,6 +29,8 @@ Reference: Azar, Gómez & Kappen (2012), "Dynamic Policy Programming", JMLR 13,
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 from jax import lax
@@ -185,3 +187,39 @@ def bellman_error(
     Scalar non-negative Bellman error.
   """
   return jnp.abs(v_new_tm1 - (r_t + discount_t * v_old_t))
+
+
+def dpp_preference_bounds(
+    iteration: ArrayLike,
+    reward_bound: ArrayLike,
+    discount: ArrayLike,
+    eta: ArrayLike,
+    num_actions: int,
+) -> tuple[Array, Array]:
+  """The range [lower, upper] that exact DPP's iterate Ψ_k (eq. 3.17, from Ψ_0 = 0) stays in.
+
+  With |r| ≤ R, h = log|A|/η and M_η Ψ ∈ [max_a Ψ − h, max_a Ψ] (`boltzmann_softmax`):
+    - max_a Ψ_{k+1}(s, ·) ≤ h + R + γ·sup max Ψ_k, so every preference is ≤ B = (R + h)/(1 − γ);
+    - max_a Ψ_{k+1}(s, ·) ≥ −R + γ(inf max Ψ_k − h), so every state's best preference and
+      M_ηΨ_k are ≥ −B − h;
+    - hence Ψ_{k+1}(s, a) ≥ Ψ_k(s, a) − c with c = (1 + γ)B + R + γh: the preferences of
+      suboptimal actions fall at most linearly in k (Ψ_k ≈ k·(Q* − V*) for them; Azar et al.
+      2012, the action gaps of `dpp_jax.tabular.dpp`).
+  So Ψ_k ∈ [−k·c, B]. Each step of the derivation holds sample by sample, so the sampled
+  targets OΨ_k of an iterate inside this range lie in [−(k + 1)·c, B] too. An approximate
+  iterate far outside it has diverged (`dpp_jax.train.target_divergence`).
+
+  Args:
+    iteration: k (may be traced).
+    reward_bound: R ≥ sup |r|.
+    discount: γ in [0, 1).
+    eta: η > 0.
+    num_actions: |A|.
+
+  Returns:
+    (lower, upper) = (−k·c, B).
+  """
+  h = math.log(num_actions) / jnp.asarray(eta)
+  upper = (reward_bound + h) / (1 - discount)
+  step = (1 + discount) * upper + reward_bound + discount * h
+  return -jnp.asarray(iteration).astype(step.dtype) * step, upper

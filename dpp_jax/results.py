@@ -58,7 +58,7 @@ def metrics_rows(metrics: Mapping[str, np.ndarray], seeds: Sequence[int], hparam
 
 def summarise_runs(metrics: Mapping[str, np.ndarray]) -> dict:
   """Per-group summary of [B, T] metrics: success ever / at the final iteration, first
-  successful iteration, final dictionary size, NaN runs, median rewards.
+  successful iteration, final dictionary size, NaN runs, diverged runs (`train.target_divergence`), median rewards.
 
   "Ever" is what the thesis reports (it stops a run at its first success); "final" is
   whether the policy still succeeds at the last iteration.
@@ -76,6 +76,7 @@ def summarise_runs(metrics: Mapping[str, np.ndarray]) -> dict:
     test_reward_final_median=float(np.median(reward[:, -1])),
     best_test_reward_median=float(np.median(np.nanmax(reward, axis=1))) if np.isfinite(reward).any() else None,
     nan_runs=int(np.asarray(metrics.get("nan", np.zeros_like(success)), bool).any(axis=1).sum()),
+    diverged_runs=int(np.asarray(metrics.get("diverged", np.zeros_like(success)), bool).any(axis=1).sum()),
     dict_final_mean=None,
     dict_final_max=None,
     dictionary_full_runs=0,

@@ -30,6 +30,8 @@ and counted in the metric ``quarantined`` (rows of this iteration's batch left o
 ``explore_reward`` is the mean over the others). They do not raise the ``nan`` flag, so
 one bad step no longer ends a run's learning: ``nan`` means a fit went non-finite anyway
 (the learner kept its last finite weights) or the greedy test reward is not finite.
+``diverged`` flags a finite iterate whose regression targets left the range that the
+learner's recursion can produce (`target_divergence`, `Learner.target_range`).
 
 For progress reporting and checkpointing, `make_trainer` exposes the same loop as
 `init` + `run(state, hparams, num_iterations)` chunks: running chunks back to back
@@ -47,7 +49,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from dpp_jax import operators
-from dpp_jax.buffer import Buffer, Transitions, buffer_add, buffer_init, masked_mean, newest_rows, quarantine
+from dpp_jax.buffer import (Buffer, Transitions, buffer_add, buffer_init, buffer_valid_mask, masked_mean, newest_rows,
+                            quarantine)
 from dpp_jax.env import Env
 from dpp_jax.hparams import HParams, check_positive_int, hparams_violations, validate_hparams
 from dpp_jax.learners.base import CapacityPlan, Learner, policy_snapshot
@@ -212,6 +215,28 @@ def batch_metrics(batch: Transitions, rows: Transitions, valid) -> dict:
   return {"explore_reward": explore, "quarantined": jnp.sum(~valid, dtype=jnp.int32)}
 
 
+# How far past `Learner.target_range` a target may lie before the run counts as diverged: the
+# range's R is the largest |r| seen so far (not the supremum), and an approximate iterate
+# overshoots by its fit error; both are far below 10×. A diverged KDPP run measured at
+# 40 DOF had targets 10⁶× outside (docs/deep_dpp.md).
+DIVERGENCE_FACTOR = 10.0
+
+
+def target_divergence(learner: Learner, fit_metrics: dict, buffer: Buffer, hparams: HParams, iteration):
+  """bool []: the fit's targets (metrics ``target_min``, ``target_max``) lie more than
+  `DIVERGENCE_FACTOR` times outside `learner.target_range` of this iteration, with R the
+  largest |reward| of the buffer's valid rows (e.g. exact DPP's range,
+  `operators.dpp_preference_bounds`). The iterate is finite but no longer one that DPP's
+  recursion can produce; the ``nan`` flag does not see it. False for a learner without a
+  range. Shared with the host loop (`dpp_jax.host.host_fit`)."""
+  if learner.target_range is None or "target_min" not in fit_metrics:
+    return jnp.zeros((), bool)
+  reward = buffer.data.reward
+  reward_bound = jnp.max(jnp.where(buffer_valid_mask(buffer), jnp.abs(reward), jnp.zeros_like(reward)))
+  lower, upper = learner.target_range(iteration, reward_bound, hparams)
+  return (fit_metrics["target_min"] < DIVERGENCE_FACTOR * lower) | (fit_metrics["target_max"] > DIVERGENCE_FACTOR * upper)
+
+
 def iteration_metrics(fit_metrics: dict, test_reward, batch: Transitions, spec, iteration, rows=None,
                       valid=None) -> dict:
   """The learner's metrics plus the loop's: test reward, success, the batch's metrics
@@ -327,6 +352,7 @@ def learn(loop: Loop, hparams: HParams, state: TrainState):
   batch = loop.collect(loop, state.learner_state, hparams, key_collect, state.iteration)
   buffer = loop.add_to_buffer(state.buffer, batch)
   learner_state, fit_metrics = learner.fit(state.learner_state, buffer, batch, hparams)
+  fit_metrics = dict(fit_metrics, diverged=target_divergence(learner, fit_metrics, buffer, hparams, state.iteration))
   test_reward = loop.evaluate(loop, learner_state, hparams, key_test)
   rows, valid = newest_rows(buffer, batch.action.shape[0])  # the batch as the buffer holds it
   metrics = iteration_metrics(fit_metrics, test_reward, batch, spec, state.iteration, rows, valid)

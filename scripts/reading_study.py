@@ -128,7 +128,7 @@ def _format(row) -> str:
   return (f"{row['algo']:>5} n={row['dof']:<2} {row['angles']:>8} {row['regularizer']:>8} {row['prior']:>4} {point:<28} "
           f"ever {row['success_ever']:.2f} final {row['success_final']:.2f} first {first:>5} "
           f"dict {row['dict_final_mean']:7.1f} full {row['dictionary_full_runs']:>2} nan {row['nan_runs']:>2} "
-          f"jitter {row['jitter_runs']:>2} best {row['best_test_reward_median']:8.2f}")
+          f"jitter {row['jitter_runs']:>2} div {row.get('diverged_runs', 0):>2} best {row['best_test_reward_median']:8.2f}")
 
 
 if __name__ == "__main__":

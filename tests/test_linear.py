@@ -192,7 +192,7 @@ def test_algorithm3_sampled_states_learns_line_world():
   train = jax.jit(jax.vmap(make_sampled_train(env, learner, cfg, sampler), in_axes=(0, None)))
   state, m = train(jax.random.split(jax.random.PRNGKey(0), 8), hp)
   assert set(m) == {"bellman_error", "fit_residual", "nan", "test_reward", "success", "explore_reward", "iteration",
-                    "invalid_hparams", "quarantined"}
+                    "invalid_hparams", "quarantined", "target_min", "target_max", "diverged"}
   assert m["test_reward"].shape == (8, 10)
   assert state.buffer.data.action.shape == (8, 300)  # Alg. 3: the iteration's samples only
   obs = np.asarray(state.buffer.data.obs)

@@ -297,3 +297,44 @@ def test_rank_errors():
     ops.boltzmann_softmax(jnp.zeros((2, 3)), 1.0)
   with pytest.raises(ValueError, match="rank 1"):
     ops.dpp_target(jnp.zeros(3), 0, 0.0, 0.9, jnp.zeros((2, 3)), 1.0)
+
+
+# ---------------------------------------------------------------------------------
+# The range of exact DPP's iterates (`dpp_preference_bounds`).
+
+
+@pytest.mark.parametrize("gamma,eta,num_actions", [(0.95, 0.01, 5), (0.9, 1.0, 3), (0.5, 10.0, 9)])
+def test_dpp_iterates_stay_in_the_stated_range(x64, gamma, eta, num_actions):
+  """Exact DPP (`tabular.dpp`, float64) on Garnet MDPs with mixed-sign rewards: every
+  iterate Ψ_k and every sampled target OΨ_k lie in the range of iteration k (k + 1)."""
+  num_iterations, reward_bound = 60, 2.0
+  for seed in range(3):
+    P, R = (np.asarray(x) for x in tabular.random_mdp(jax.random.key(seed), 7, num_actions, branching=3,
+                                                        reward_range=(-reward_bound, 1.0)))
+    _, history = tabular.dpp(P, R, gamma, eta, num_iterations=num_iterations, return_history=True)
+    history = np.asarray(history)
+    k = np.arange(num_iterations + 1)
+    lower, upper = (np.asarray(b) for b in ops.dpp_preference_bounds(k, reward_bound, gamma, eta, num_actions))
+    assert np.all(history.min(axis=(1, 2)) >= lower - 1e-9)
+    assert np.all(history.max(axis=(1, 2)) <= upper + 1e-9)
+    # Sampled targets of iterate k: every (s, a, s') with a successor of positive probability.
+    s, a, t = np.nonzero(P > 0)
+    targets = jax.vmap(jax.vmap(ops.dpp_target, (0, 0, 0, None, 0, None)), (0, None, None, None, 0, None))(
+      history[:, s], a, R[s, a], gamma, history[:, t], eta)
+    lower_next, _ = ops.dpp_preference_bounds(k + 1, reward_bound, gamma, eta, num_actions)
+    assert np.all(np.asarray(targets).min(axis=1) >= np.asarray(lower_next) - 1e-9)
+    assert np.all(np.asarray(targets).max(axis=1) <= upper + 1e-9)
+
+
+def test_dpp_lower_range_must_grow_with_k(x64):
+  """The lower end has to fall with k: a suboptimal action's preference does (its gap
+  grows linearly), below any k-free range [−B, B]; and the range is not vacuous: the
+  iterate falls at more than half the rate c/((1 + γ)/(1 − γ)) (the bound's slack: the
+  worst case takes every next-state value at its extreme)."""
+  gamma, eta, num_iterations = 0.9, 1.0, 200
+  P = np.zeros((1, 2, 1)); P[..., 0] = 1.0  # one state, a good and a bad action
+  R = np.array([[1.0, -1.0]])
+  psi = np.asarray(tabular.dpp(P, R, gamma, eta, num_iterations=num_iterations))
+  lower, upper = (float(b) for b in ops.dpp_preference_bounds(num_iterations, 1.0, gamma, eta, 2))
+  assert psi.min() < -upper
+  assert lower <= psi.min() < 0.5 * lower * (1 - gamma) / (1 + gamma)

@@ -120,3 +120,31 @@ def test_invalid_hparams_under_jit_are_flagged_in_the_metrics():
   assert "gamma" in str(err.value)
   _, ok = jax.jit(train)(jax.random.PRNGKey(0), HP.as_arrays())
   raise_for_violations(ok)  # a valid run passes
+
+
+def test_diverged_flags_targets_far_outside_the_dpp_range():
+  """`target_divergence`: a learning KDPP run stays inside 10× exact DPP's range
+  (`operators.dpp_preference_bounds`) and is never flagged; the same run with its targets
+  blown up by 10⁶ from iteration 3 on (as a fit that ran away would give) is flagged from
+  there, and the NaN flag does not see it."""
+  from dpp_jax import operators
+  from dpp_jax.train import DIVERGENCE_FACTOR
+
+  env = LineWorld()
+  learner = kdpp(env.spec, capacity=64, prior="zero")
+  _, m = jax.jit(make_train(env, learner, CFG))(jax.random.PRNGKey(0), HP.as_arrays())
+  assert not np.asarray(m["diverged"]).any()
+  k = np.arange(CFG.iterations)
+  reward_bound = 10 * (1 + 0.5) ** 2  # |r| ≤ 10·(x' − 0.5)² on x ∈ [−1, 1]
+  lower, upper = operators.dpp_preference_bounds(k + 1, reward_bound, HP.gamma, HP.eta, env.spec.num_actions)
+  assert np.all(np.asarray(m["target_min"]) >= np.asarray(lower)) and np.all(np.asarray(m["target_max"]) <= upper)
+
+  def blown_up_fit(state, buffer, batch, hparams):
+    state, metrics = learner.fit(state, buffer, batch, hparams)
+    scale = jnp.where(buffer.size > 3 * CFG.rollouts * CFG.steps, 1e6, 1.0)
+    return state, dict(metrics, target_min=metrics["target_min"] * scale, target_max=metrics["target_max"] * scale)
+
+  _, blown = jax.jit(make_train(env, learner._replace(fit=blown_up_fit), CFG))(jax.random.PRNGKey(0), HP.as_arrays())
+  np.testing.assert_array_equal(np.asarray(blown["diverged"]), k >= 3)
+  assert not np.asarray(blown["nan"]).any()
+  assert DIVERGENCE_FACTOR * abs(float(np.asarray(lower)[-1])) < 1e6 * abs(float(np.asarray(m["target_min"])[-1]))

@@ -24,6 +24,11 @@ best test so far when `TrainConfig.keep_best` is set. The default keeps the whol
 `capacity` (a `CapacityPlan`, the kernel learners') lets the training loop run the
 iterations at a smaller capacity while the state fits (`train.loop_run`).
 
+`target_range(iteration, reward_bound, hparams) -> (lower, upper)` bounds the regression
+targets of iteration k while the iterate has not diverged (`dpp_target_range`,
+`greedy_target_range`); the loop flags a run whose targets leave it by far
+(`dpp_jax.train.target_divergence`). ``None``: no such check.
+
 `hparam_fields` names the `HParams` fields the learner reads (the training loop adds
 `LOOP_FIELDS`: η_explore of the exploration policy). All learners share one `HParams`
 pytree, so that one vmapped sweep takes any learner; a grid over a field the chosen learner
@@ -35,6 +40,8 @@ the check.
 from __future__ import annotations
 
 from typing import Any, Callable, NamedTuple
+
+from dpp_jax import operators
 
 
 class CapacityPlan(NamedTuple):
@@ -72,10 +79,25 @@ class Learner(NamedTuple):
   snapshot: Callable[[Any], Any] | None = None  # state -> the part `preferences` reads
   hparam_fields: tuple[str, ...] | None = None  # HParams fields init/preferences/fit read
   capacity: CapacityPlan | None = None  # smaller capacities the loop may run at (None: always this one)
+  target_range: Callable[..., Any] | None = None  # (k, R, hparams) -> the targets' (lower, upper)
 
 
 # What the training loop itself reads of HParams (the exploration policy, eq. 5.9).
 LOOP_FIELDS = ("eta_explore",)
+
+
+def dpp_target_range(num_actions: int, iteration, reward_bound, hparams):
+  """The range of the DPP targets OΨ_k (eq. 3.17) of iteration k: exact DPP's Ψ_{k+1}
+  (`operators.dpp_preference_bounds`)."""
+  return operators.dpp_preference_bounds(iteration + 1, reward_bound, hparams.gamma, hparams.eta, num_actions)
+
+
+def greedy_target_range(iteration, reward_bound, hparams):
+  """The range of the greedy targets r + γ·max_a Q_k(s', a) (fitted Q-iteration, LSPE) and of
+  LSPI's Q^π: |Q| ≤ R/(1 − γ) for every policy's values and every iterate from Q_0 = 0."""
+  del iteration
+  bound = reward_bound / (1 - hparams.gamma)
+  return -bound, bound
 
 
 def check_swept_fields(learner: Learner, names) -> None:

@@ -73,7 +73,7 @@ from dpp_jax import operators
 from dpp_jax.buffer import Buffer, Transitions, buffer_valid_mask, filled_mask, masked_mean, newest_rows, valid_mean
 from dpp_jax.env import EnvSpec
 from dpp_jax.hparams import HParams, check_positive_int
-from dpp_jax.learners.base import Learner
+from dpp_jax.learners.base import Learner, dpp_target_range, greedy_target_range
 
 Target = Literal["dpp", "greedy"]
 TARGETS = ("dpp", "greedy")
@@ -419,6 +419,8 @@ def fit(state: DeepState, buffer: Buffer, batch: Transitions, hparams: HParams, 
     "bellman_error": bellman,
     "target_mean": y_mean,
     "target_std": y_std,
+    "target_min": jnp.min(jnp.where(valid_mask, y, jnp.inf)),
+    "target_max": jnp.max(jnp.where(valid_mask, y, -jnp.inf)),
     "action_gap": masked_mean(gap, batch_valid),
     "action_gap_max": jnp.max(jnp.where(batch_valid, gap, -jnp.inf)),
     "fit_rmse": jnp.sqrt(jnp.sum(residual**2) / count),
@@ -479,6 +481,8 @@ def deep_learner(spec: EnvSpec, config: DeepConfig, *, optimizer=None, network: 
     fit=functools.partial(fit, optimizer=optimizer, **bound),
     config=config,
     hparam_fields=("gamma", "learning_rate") + (("eta",) if config.target == "dpp" else ()),
+    target_range=(functools.partial(dpp_target_range, spec.num_actions) if config.target == "dpp"
+                  else greedy_target_range),
   )
 
 

@@ -93,7 +93,7 @@ from dpp_jax.buffer import Buffer, Transitions, buffer_valid_mask, masked_mean, 
 from dpp_jax.dictionary import KernelDictionary, dictionary_center, dictionary_init, dictionary_insert
 from dpp_jax.env import EnvSpec
 from dpp_jax.hparams import HParams, check_positive_int
-from dpp_jax.learners.base import CapacityPlan, Learner
+from dpp_jax.learners.base import CapacityPlan, Learner, dpp_target_range, greedy_target_range
 from dpp_jax.solvers import HIGHEST, Solution, masked_solve
 
 Target = Literal["dpp", "greedy"]
@@ -222,6 +222,7 @@ class _Sums(NamedTuple):
   y_sum: jax.Array  # [] Σ y
   y_sq: jax.Array  # [] Σ y²
   y_min: jax.Array  # [] min y
+  y_max: jax.Array  # [] max y
   count: jax.Array  # [] N (valid rows)
   filled: jax.Array  # [] filled rows, quarantined ones included (`buffer.valid_mean`)
 
@@ -405,7 +406,8 @@ def _empty_sums(ks: KernelSpec) -> _Sums:
   c, scalar = ks.capacity, jnp.zeros((), _dtype())
   return _Sums(gram=zeros((c, c), not ks.incremental), cross=zeros((c, c), ks.lstd),
                phi_y=zeros((c,), not ks.lstd), phi_r=zeros((c,), ks.lstd), phi_sum=zeros((c,), not ks.incremental),
-               y_sum=scalar, y_sq=scalar, y_min=jnp.full((), jnp.inf, _dtype()), count=scalar, filled=scalar)
+               y_sum=scalar, y_sq=scalar, y_min=jnp.full((), jnp.inf, _dtype()),
+               y_max=jnp.full((), -jnp.inf, _dtype()), count=scalar, filled=scalar)
 
 
 def accumulate_chunk(ks: KernelSpec, grown: KernelState, k_a, rows: Transitions, valid, rho_s, hp: HParams,
@@ -436,6 +438,7 @@ def accumulate_chunk(ks: KernelSpec, grown: KernelState, k_a, rows: Transitions,
   y_valid = jnp.where(valid > 0, y, 0.0)  # statistics over valid targets only
   return sums._replace(y_sum=sums.y_sum + jnp.sum(y_valid), y_sq=sums.y_sq + jnp.sum(y_valid**2),
                        y_min=jnp.minimum(sums.y_min, jnp.min(jnp.where(valid > 0, y, jnp.inf))),
+                       y_max=jnp.maximum(sums.y_max, jnp.max(jnp.where(valid > 0, y, -jnp.inf))),
                        count=sums.count + jnp.sum(valid),
                        filled=sums.filled + jnp.sum(valid if filled is None else filled))
 
@@ -612,6 +615,8 @@ def fit(ks: KernelSpec, state: KernelState, buffer: Buffer, batch: Transitions, 
     "dictionary_added": num_added,
     "bellman_error": bellman_error(ks, new_state, grown, batch, hparams, valid),
     "target_std": jnp.sqrt(jnp.maximum(valid_mean(sums.y_sq, sums.count, sums.filled) - y_mean**2, 0.0)),
+    "target_min": sums.y_min,
+    "target_max": sums.y_max,
     "solve_jitter": solution.jitter,
     "nan": ~finite,
   }
@@ -696,6 +701,13 @@ def policy_part(state: KernelState) -> KernelState:
                         feature_sum=jnp.zeros((1,), state.gram.dtype))
 
 
+def target_range(target: Target, num_actions: int):
+  """`Learner.target_range` of the target kind: OΨ_k (eq. 3.17) or the greedy one."""
+  if target == "dpp":
+    return functools.partial(dpp_target_range, num_actions)
+  return greedy_target_range
+
+
 def kernel_learner(spec: EnvSpec, config: KernelConfig, *, target: Target, update: Update, name: str) -> Learner:
   """Binds the functions above to one cell of the Table 5.1 2×2 (module docstring).
 
@@ -722,4 +734,4 @@ def kernel_learner(spec: EnvSpec, config: KernelConfig, *, target: Target, updat
                         at_capacity=lambda c: unbucketed(dataclasses.replace(config, capacity=c, buckets=0)))
   return Learner(name=name, init=functools.partial(init, ks), preferences=functools.partial(preferences, ks),
                  fit=functools.partial(fit, ks), config=config, snapshot=policy_part, hparam_fields=fields,
-                 capacity=plan)
+                 capacity=plan, target_range=target_range(target, spec.num_actions))

@@ -72,7 +72,7 @@ from dpp_jax.buffer import Buffer, Transitions, buffer_valid_mask, filled_mask, 
 from dpp_jax.env import EnvSpec
 from dpp_jax.features import RBFGrid
 from dpp_jax.hparams import HParams, check_positive_int
-from dpp_jax.learners.base import Learner
+from dpp_jax.learners.base import Learner, dpp_target_range
 from dpp_jax.solvers import HIGHEST, masked_solve
 
 Rule = Literal["sadpp", "lspi", "lspe"]
@@ -491,6 +491,9 @@ def fit(ls: LinearSpec, state, buffer: Buffer, batch: Transitions, hparams: HPar
     "fit_residual": fit_residual(ls, new_state, buffer, chunk, psi_t, quantity, w, hparams),
     "nan": ~finite,
   }
+  if ls.rule == "sadpp":  # the DPP targets' range (`Learner.target_range`)
+    metrics["target_min"] = jnp.min(jnp.where(w > 0, quantity, jnp.inf))
+    metrics["target_max"] = jnp.max(jnp.where(w > 0, quantity, -jnp.inf))
   return new_state, metrics
 
 
@@ -517,15 +520,17 @@ def linear_learner(rule: Rule, spec: EnvSpec, config: LinearConfig | None = None
   V = L_ηΨ for SADPP, max_a Q for LSPI/LSPE), ``fit_residual`` (RMS over all reused
   samples of Ψ_{k+1}(s, a) − y: y = OΨ_k for SADPP, r + γ max_a Q_k(s', a) for LSPE, the
   TD error r + γQ_{k+1}(s', π_k(s')) − Q_{k+1}(s, a) of the LSTD-Q fixed point for LSPI)
-  and ``nan`` (non-finite weights: the previous weights are kept).
+  and ``nan`` (non-finite weights: the previous weights are kept); SADPP adds
+  ``target_min`` and ``target_max`` of OΨ_k over the reused samples (`Learner.target_range`).
   """
   if rule not in RULES:
     raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
   config = _make_config(config, overrides)
   ls = linear_spec(rule, spec, config)
   fields = {"sadpp": ("eta", "gamma", "sigma"), "lspi": ("gamma", "sigma"), "lspe": ("gamma", "sigma", "beta")}[rule]
+  target_range = functools.partial(dpp_target_range, spec.num_actions) if rule == "sadpp" else None
   return Learner(name=rule, init=functools.partial(init, ls), preferences=functools.partial(preferences, ls),
-                 fit=functools.partial(fit, ls), config=config, hparam_fields=fields)
+                 fit=functools.partial(fit, ls), config=config, hparam_fields=fields, target_range=target_range)
 
 
 def sadpp(spec: EnvSpec, config: LinearConfig | None = None, **overrides) -> Learner:
