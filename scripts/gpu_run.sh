@@ -7,6 +7,7 @@
 # MuJoCo: carry the wheels (see gpu_session.sh for the pip download line) in .whl.
 #
 # What is still to run, one device call (<= 600 s) per line, most valuable first (docs/gpu.md):
+#   bash scripts/gpu_run.sh reading_rho_s                      # issue 15: ρ_s × TOL at 10 DOF, 60 runs
 #   READING_DOFS=20 READING_SEEDS=25 bash scripts/gpu_run.sh reading_kdpp   # issue 15; 200 runs at 20 DOF need
 #       107 GiB (session 13, out of an H100's memory): 25 seeds x 2 action widths = 50 runs fit
 #   CAP_TUNED_S=200 bash scripts/gpu_run.sh ch5_20_kdpp bench_pref finger cap_tuned   # issue 2; hand timings
@@ -81,6 +82,13 @@ for s in "$@"; do
                       --angles relative --regularizer sigma2 --prior zero,mean --eta-explore 0.01,0.03 \
                       --action-bandwidth 1,11.43 --state-bandwidth 0.7,1 --tol 0.05,0.2 --sigma 0.1,0.001 --seeds 10 \
                       --json /tmp/res/reading_screen.jsonl ;;
+    # The state kernel's width with TOL (docs/results.md, "The state kernel's width"): choosing seeds
+    # 0–9, the thesis reading at 10 DOF with absolute angles; RHO_OFFSET=100 repeats the chosen row fresh.
+    reading_rho_s) stage reading_rho_s 560 python3 scripts/reading_study.py --algos kdpp --dofs "${RHO_DOFS:-10}" \
+                     --angles absolute --regularizer sigma2 --prior zero --action-bandwidth 11.43 \
+                     --state-bandwidth "${RHO_S:-0.5,0.7,1}" --tol "${RHO_TOL:-0.025,0.1}" --capacity 4096 \
+                     --seeds "${RHO_SEEDS:-10}" --seed-offset "${RHO_OFFSET:-0}" --json /tmp/res/reading_rho_s.jsonl \
+                     --save-metrics /tmp/res/reading_rho_s_npz ;;
     reading_baselines) stage reading_baselines 560 python3 scripts/reading_study.py --algos klspi,klspe \
                     --dofs "${READING_DOFS:-10,20,40}" --angles relative --regularizer sigma2 --prior zero \
                     --action-bandwidth 11.43 --seeds 100 --seed-offset 100 --json /tmp/res/reading_baselines.jsonl ;;
