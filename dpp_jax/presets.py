@@ -11,6 +11,12 @@ thesis best in the reading study (docs/results.md, "The reading study"): the rid
 term σ² of eqs. 5.1–5.3 (not σ²·N) and a kernel on the raw radian increments of §5.2.1
 with ρ = 1, i.e. ρ_a = 1/0.0875 = 11.43 on the library's encoding.
 
+`reading`: the `thesis` reading with the kernel widths and TOL that the reading study
+chose per n on seeds 0–9 and reported on fresh seeds (docs/results.md, "Per n: the state
+kernel's width"): a narrower state kernel at n ≤ 10 (it places the greedy policy's stop
+within a step of the target), a narrower action kernel from n = 10, wider state kernels at
+20 and 40 DOF (a dictionary that fits 4096 slots).
+
 `default`: the settings found by the library's own vmapped sweeps to make KDPP learn
 the reacher (docs/results.md has the sweep and its numbers).
 """
@@ -56,6 +62,32 @@ def thesis_preset(dof: int) -> Preset:
   )
 
 
+# The reading study's choices per n (docs/results.md): (largest n, ρ_s, TOL, ρ_a, capacity).
+# Measured at n = 2, 5 with absolute angles and at 10, 20, 40 with relative ones; an n in
+# between takes the row of the next measured n above it.
+READING_ROWS = (
+  (2, 0.7, 0.025, RAW_RADIAN_ACTION_BANDWIDTH, 1024),
+  (5, 0.7, 0.1, RAW_RADIAN_ACTION_BANDWIDTH, 1024),
+  (10, 0.7, 0.1, 3.0, 4096),
+  (20, 1.5, 0.05, 3.0, 4096),
+  (40, 2.0, 0.05, 3.0, 4096),
+)
+
+
+def reading_preset(dof: int) -> Preset:
+  """`thesis` (λ = σ², zero prior, §5.2.1's γ, σ, η, T, I, J) with ρ_s, TOL, ρ_a and the
+  capacity of `READING_ROWS` for n: TOL departs from the stated 0.025 at n = 5 and 10 (a
+  dictionary 3.4× smaller at 5 DOF with the same success on seeds 0–9; 0.025 fills 4096
+  slots at 10)."""
+  thesis = thesis_preset(dof)
+  _, rho_s, tol, rho_a, capacity = next((row for row in READING_ROWS if dof <= row[0]), READING_ROWS[-1])
+  return Preset(
+    train=thesis.train,
+    hparams=thesis.hparams._replace(state_bandwidth=rho_s, tol=tol, action_bandwidth=rho_a),
+    learner=dict(thesis.learner, capacity=capacity),
+  )
+
+
 def default_preset(dof: int) -> Preset:
   """The thesis's T, I, J, γ and η with the kernel, regulariser and exploration settings
   that made KDPP learn the relative-angle 5-DOF reacher in our sweeps (docs/results.md):
@@ -71,7 +103,8 @@ def default_preset(dof: int) -> Preset:
   )
 
 
-PRESETS = {"thesis": thesis_preset, "thesis-literal": thesis_literal_preset, "default": default_preset}
+PRESETS = {"thesis": thesis_preset, "thesis-literal": thesis_literal_preset, "reading": reading_preset,
+           "default": default_preset}
 
 
 def pendulum_thesis_preset() -> Preset:
@@ -110,7 +143,8 @@ def bottle_cap_thesis_preset() -> Preset:
 # Presets by environment: name -> factory(**env options the preset depends on). The
 # first name of each environment is its default (what `dpp-train` uses without --preset).
 ENV_PRESETS: dict[str, dict[str, Any]] = {
-  "reacher": {"default": default_preset, "thesis": thesis_preset, "thesis-literal": thesis_literal_preset},
+  "reacher": {"default": default_preset, "thesis": thesis_preset, "thesis-literal": thesis_literal_preset,
+              "reading": reading_preset},
   "pendulum": {"thesis": pendulum_thesis_preset},
   "finger": {"thesis": finger_thesis_preset},
   "bottle_cap": {"thesis": bottle_cap_thesis_preset},

@@ -85,10 +85,10 @@ for s in "$@"; do
     # The state kernel's width with TOL (docs/results.md, "The state kernel's width"): choosing seeds
     # 0–9, the thesis reading at 10 DOF with absolute angles; RHO_OFFSET=100 repeats the chosen row fresh.
     reading_rho_s) stage reading_rho_s 560 python3 scripts/reading_study.py --algos kdpp --dofs "${RHO_DOFS:-10}" \
-                     --angles absolute --regularizer sigma2 --prior zero --action-bandwidth 11.43 \
+                     --angles "${RHO_ANGLES:-absolute}" --regularizer sigma2 --prior zero --action-bandwidth "${RHO_A:-11.43}" \
                      --state-bandwidth "${RHO_S:-0.5,0.7,1}" --tol "${RHO_TOL:-0.025,0.1}" --capacity 4096 \
                      --seeds "${RHO_SEEDS:-10}" --seed-offset "${RHO_OFFSET:-0}" --json /tmp/res/reading_rho_s.jsonl \
-                     --save-metrics /tmp/res/reading_rho_s_npz ;;
+                     --save-metrics /tmp/res/reading_rho_s_npz ${RHO_EXTRA:-} ;;
     reading_baselines) stage reading_baselines 560 python3 scripts/reading_study.py --algos klspi,klspe \
                     --dofs "${READING_DOFS:-10,20,40}" --angles relative --regularizer sigma2 --prior zero \
                     --action-bandwidth 11.43 --seeds 100 --seed-offset 100 --json /tmp/res/reading_baselines.jsonl ;;

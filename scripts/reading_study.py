@@ -114,11 +114,12 @@ def main(argv=None):
 
 # "–" in a grid column: the preset's value (thesis: TOL 0.025, 0.05 from 20 DOF; η_explore 0.01).
 TABLE_COLUMNS = (("algo", "algo"), ("n", "dof"), ("angles", "angles"), ("λ", "regularizer"), ("prior", "prior"),
-                 ("centre", "ridge_centre"), ("ρ_a", "grid.action_bandwidth"), ("TOL", "grid.tol"), ("η_x", "grid.eta_explore"),
+                 ("centre", "ridge_centre"), ("ρ_a", "grid.action_bandwidth"), ("ρ_s", "grid.state_bandwidth"), ("TOL", "grid.tol"),
+                 ("η", "grid.eta"), ("η_x", "grid.eta_explore"),
                  ("C", "capacity"), ("dtype", "dtype"), ("seeds", "seed_offset"), ("runs", "runs"),
                  ("success ever", "success_ever"), ("success final", "success_final"),
                  ("first", "first_success_mean"), ("dict", "dict_final_mean"), ("full", "dictionary_full_runs"),
-                 ("jitter", "jitter_runs"), ("nan", "nan_runs"), ("best r", "best_test_reward_median"),
+                 ("jitter", "jitter_runs"), ("nan", "nan_runs"), ("div", "diverged_runs"), ("best r", "best_test_reward_median"),
                  ("final r", "test_reward_final_median"), ("s", "seconds"))
 
 

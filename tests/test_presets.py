@@ -58,3 +58,17 @@ def test_cli_uses_the_environments_preset(tmp_path, capsys):
   assert summary["preset"] == "thesis" and summary["train_config"]["steps"] == 5
   assert cli.main(["--env", "pendulum", "--preset", "default", "--out", str(tmp_path / "b")]) == 2
   assert "no preset 'default' for env 'pendulum'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("dof,rho_s,tol,rho_a,capacity", [
+  (2, 0.7, 0.025, RAW_RADIAN_ACTION_BANDWIDTH, 1024), (5, 0.7, 0.1, RAW_RADIAN_ACTION_BANDWIDTH, 1024),
+  (10, 0.7, 0.1, 3.0, 4096), (20, 1.5, 0.05, 3.0, 4096), (40, 2.0, 0.05, 3.0, 4096), (7, 0.7, 0.1, 3.0, 4096)])
+def test_reading_is_the_thesis_reading_with_the_studys_widths_per_n(dof, rho_s, tol, rho_a, capacity):
+  """docs/results.md, "Per n": only ρ_s, TOL, ρ_a and the capacity differ from `thesis`."""
+  thesis, reading = get_preset("thesis", dof), get_preset("reading", dof)
+  assert reading.train == thesis.train
+  hp = reading.hparams
+  assert (hp.state_bandwidth, hp.tol, hp.action_bandwidth) == (rho_s, tol, rho_a)
+  assert hp._replace(state_bandwidth=1.0, tol=thesis.hparams.tol, action_bandwidth=thesis.hparams.action_bandwidth) \
+    == thesis.hparams
+  assert reading.learner == dict(thesis.learner, capacity=capacity)
