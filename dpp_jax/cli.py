@@ -406,7 +406,8 @@ def _write_outputs(args, run: _Run, metrics, seconds) -> None:
   hp_columns = {f: v if v.ndim == 1 else v.reshape(v.shape[0], -1)[:, 0] for f, v in hp_columns.items()}
   header, rows = metrics_rows(metrics, run.sweep.seeds, hp_columns, np.asarray(seconds))
   write_csv(os.path.join(args.out, "metrics.csv"), header, rows)
-  labels = [", ".join(f"{k}={v:g}" for k, v in row.items()) or "default" for row in run.sweep.grid]
+  preset = f"preset {_preset_name(args)}"
+  labels = [", ".join(f"{k}={v:g}" for k, v in row.items()) or preset for row in run.sweep.grid]
   plot_learning_curves(os.path.join(args.out, "learning_curve.png"), metrics, labels,
                        title=f"{run.learner.name} on {run.env.spec.name}",
                        success_threshold=run.env.spec.success_threshold)

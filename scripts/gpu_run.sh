@@ -7,7 +7,9 @@
 # MuJoCo: carry the wheels (see gpu_session.sh for the pip download line) in .whl.
 #
 # What is still to run, one device call (<= 600 s) per line, most valuable first (docs/gpu.md):
-#   bash scripts/gpu_run.sh reading_rho_s                      # issue 15: ρ_s × TOL at 10 DOF, 60 runs
+#   RHO_DOFS=10 RHO_ANGLES=relative RHO_A=3 RHO_S=0.7 RHO_TOL=0.1 RHO_SEEDS=100 RHO_OFFSET=300 \
+#     bash scripts/gpu_run.sh reading_rho_s   # issue 15: the `reading` preset's rows at 100 runs (session 14 ran 30-50;
+#     RHO_DOFS=20 RHO_S=1.5 RHO_TOL=0.05, RHO_DOFS=40 RHO_S=2 RHO_TOL=0.05 likewise; 40 DOF x 100 may need 2 calls)
 #   READING_DOFS=20 READING_SEEDS=25 bash scripts/gpu_run.sh reading_kdpp   # issue 15; 200 runs at 20 DOF need
 #       107 GiB (session 13, out of an H100's memory): 25 seeds x 2 action widths = 50 runs fit
 #   CAP_TUNED_S=200 bash scripts/gpu_run.sh ch5_20_kdpp bench_pref finger cap_tuned   # issue 2; hand timings
