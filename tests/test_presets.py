@@ -72,3 +72,26 @@ def test_reading_is_the_thesis_reading_with_the_studys_widths_per_n(dof, rho_s, 
   assert hp._replace(state_bandwidth=1.0, tol=thesis.hparams.tol, action_bandwidth=thesis.hparams.action_bandwidth) \
     == thesis.hparams
   assert reading.learner == dict(thesis.learner, capacity=capacity)
+
+
+@pytest.mark.slow
+def test_reading_keeps_what_it_learns_at_two_dof_where_the_thesis_widths_do_not():
+  """The reason the `reading` preset exists (docs/results.md, "Per n"): at 2 DOF with
+  absolute angles, seeds 100–103 (the fresh set), its narrower state kernel still succeeds
+  at the last iteration in most runs, and in more than with ρ_s = 1 (the `thesis` preset),
+  the same seeds and program otherwise (4 against 2 of 4 here). ~2 min on the 2-core CPU."""
+  import numpy as np
+
+  import envs_mjx
+  from dpp_jax.learners import kdpp
+  from dpp_jax.sweep import make_sweep, run_sweep
+  from dpp_jax.train import make_train
+
+  env = envs_mjx.make_env("reacher", dof=2, angles="absolute", kinematics="analytic")
+  preset = get_preset("reading", 2)
+  train = make_train(env, kdpp(env.spec, **preset.learner), preset.train)
+  sweep = make_sweep(preset.hparams, seeds=range(100, 104), grid={"state_bandwidth": [0.7, 1.0]})
+  _, metrics = run_sweep(train, sweep)
+  final = np.asarray(metrics["success"])[:, -1].reshape(2, 4).sum(axis=1)
+  assert final[0] >= 3 and final[0] > final[1], final
+  assert np.asarray(metrics["dictionary_size"])[:4, -1].max() < 120
