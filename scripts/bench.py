@@ -148,7 +148,7 @@ def main(argv=None):
   print(f"\nPsi(s, all actions), {args.pref_states} states: factorised vs naive")
   print(f"{'dof':>4} {'A':>4} {'C':>5} {'factorised s':>13} {'naive s':>9} {'speed-up':>9} {'max|diff|':>10} {'max|Ψ|':>9}")
   for cap in [int(c) for c in args.pref_capacity.split(",") if c]:  # '' skips the comparison
-    for dof in map(int, args.pref_dofs.split(",")):
+    for dof in [int(d) for d in args.pref_dofs.split(",") if d]:  # --pref-dofs '' skips it too
       r = bench_preferences(args.pref_states, cap, dof)
       prefs.append(r)
       print(f"{dof:>4} {r['actions']:>4} {cap:>5} {r['factorised_s']:>13.5f} {r['naive_s']:>9.5f} {r['speedup']:>9.1f} {r['max_abs_diff']:>10.2e} {r['max_abs_value']:>9.2e}", flush=True)
