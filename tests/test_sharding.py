@@ -30,7 +30,7 @@ from dpp_jax.sharding import batch_mesh, default_per_device, pad_batch, padded_s
 from dpp_jax.sweep import make_sweep
 
 NUM_DEVICES = 4
-EXACT = ("dictionary_size", "dictionary_added", "dictionary_full", "iteration", "success", "nan", "trips")
+EXACT = ("dictionary_size", "dictionary_added", "dictionary_full", "iteration", "success", "nan", "diverged", "trips")
 
 
 def _problem():
@@ -57,7 +57,7 @@ def _compare(states, metrics, ref_states, ref_metrics) -> dict:
   for key, ref in ref_metrics.items():
     got, ref = np.asarray(metrics[key]), np.asarray(ref)
     case["shapes_ok"] &= got.shape == ref.shape
-    if key in EXACT:
+    if key in EXACT or ref.dtype == bool:
       case["exact_ok"] &= bool(np.array_equal(got, ref))
     else:
       scale = np.maximum(np.abs(ref.astype(np.float64)), 1.0)
