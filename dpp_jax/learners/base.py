@@ -39,6 +39,7 @@ the check.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, NamedTuple
 
 from dpp_jax import operators
@@ -98,6 +99,13 @@ def greedy_target_range(iteration, reward_bound, hparams):
   del iteration
   bound = reward_bound / (1 - hparams.gamma)
   return -bound, bound
+
+
+def target_range_for(target: str, num_actions: int):
+  """`Learner.target_range` of a target kind: ``"dpp"`` (OΨ_k, eq. 3.17) or ``"greedy"``."""
+  if target == "dpp":
+    return functools.partial(dpp_target_range, num_actions)
+  return greedy_target_range
 
 
 def check_swept_fields(learner: Learner, names) -> None:

@@ -73,7 +73,7 @@ from dpp_jax import operators
 from dpp_jax.buffer import Buffer, Transitions, buffer_valid_mask, filled_mask, masked_mean, newest_rows, valid_mean
 from dpp_jax.env import EnvSpec
 from dpp_jax.hparams import HParams, check_positive_int
-from dpp_jax.learners.base import Learner, dpp_target_range, greedy_target_range
+from dpp_jax.learners.base import Learner, target_range_for
 
 Target = Literal["dpp", "greedy"]
 TARGETS = ("dpp", "greedy")
@@ -481,8 +481,7 @@ def deep_learner(spec: EnvSpec, config: DeepConfig, *, optimizer=None, network: 
     fit=functools.partial(fit, optimizer=optimizer, **bound),
     config=config,
     hparam_fields=("gamma", "learning_rate") + (("eta",) if config.target == "dpp" else ()),
-    target_range=(functools.partial(dpp_target_range, spec.num_actions) if config.target == "dpp"
-                  else greedy_target_range),
+    target_range=target_range_for(config.target, spec.num_actions),
   )
 
 

@@ -93,7 +93,7 @@ from dpp_jax.buffer import Buffer, Transitions, buffer_valid_mask, masked_mean, 
 from dpp_jax.dictionary import KernelDictionary, dictionary_center, dictionary_init, dictionary_insert
 from dpp_jax.env import EnvSpec
 from dpp_jax.hparams import HParams, check_positive_int
-from dpp_jax.learners.base import CapacityPlan, Learner, dpp_target_range, greedy_target_range
+from dpp_jax.learners.base import CapacityPlan, Learner, target_range_for
 from dpp_jax.solvers import HIGHEST, Solution, masked_solve
 
 Target = Literal["dpp", "greedy"]
@@ -701,13 +701,6 @@ def policy_part(state: KernelState) -> KernelState:
                         feature_sum=jnp.zeros((1,), state.gram.dtype))
 
 
-def target_range(target: Target, num_actions: int):
-  """`Learner.target_range` of the target kind: OΨ_k (eq. 3.17) or the greedy one."""
-  if target == "dpp":
-    return functools.partial(dpp_target_range, num_actions)
-  return greedy_target_range
-
-
 def kernel_learner(spec: EnvSpec, config: KernelConfig, *, target: Target, update: Update, name: str) -> Learner:
   """Binds the functions above to one cell of the Table 5.1 2×2 (module docstring).
 
@@ -734,4 +727,4 @@ def kernel_learner(spec: EnvSpec, config: KernelConfig, *, target: Target, updat
                         at_capacity=lambda c: unbucketed(dataclasses.replace(config, capacity=c, buckets=0)))
   return Learner(name=name, init=functools.partial(init, ks), preferences=functools.partial(preferences, ks),
                  fit=functools.partial(fit, ks), config=config, snapshot=policy_part, hparam_fields=fields,
-                 capacity=plan, target_range=target_range(target, spec.num_actions))
+                 capacity=plan, target_range=target_range_for(target, spec.num_actions))

@@ -72,7 +72,7 @@ from dpp_jax.buffer import Buffer, Transitions, buffer_valid_mask, filled_mask, 
 from dpp_jax.env import EnvSpec
 from dpp_jax.features import RBFGrid
 from dpp_jax.hparams import HParams, check_positive_int
-from dpp_jax.learners.base import Learner, dpp_target_range
+from dpp_jax.learners.base import Learner, target_range_for
 from dpp_jax.solvers import HIGHEST, masked_solve
 
 Rule = Literal["sadpp", "lspi", "lspe"]
@@ -528,7 +528,7 @@ def linear_learner(rule: Rule, spec: EnvSpec, config: LinearConfig | None = None
   config = _make_config(config, overrides)
   ls = linear_spec(rule, spec, config)
   fields = {"sadpp": ("eta", "gamma", "sigma"), "lspi": ("gamma", "sigma"), "lspe": ("gamma", "sigma", "beta")}[rule]
-  target_range = functools.partial(dpp_target_range, spec.num_actions) if rule == "sadpp" else None
+  target_range = target_range_for("dpp", spec.num_actions) if rule == "sadpp" else None
   return Learner(name=rule, init=functools.partial(init, ls), preferences=functools.partial(preferences, ls),
                  fit=functools.partial(fit, ls), config=config, hparam_fields=fields, target_range=target_range)
 
