@@ -217,6 +217,108 @@ def compile_chunked(train, sweep: Sweep, chunk: int):
   return run, compile_s
 
 
+class SweepPlan(NamedTuple):
+  """How `planned_sweep` split a sweep so that each call fits the device's memory."""
+
+  runs: int  # the sweep's B
+  chunk: int  # runs per call (the last call is padded with copies of the last run)
+  calls: int
+  bytes_per_call: int | None  # XLA's peak estimate (argument + output + temp) of one call
+  available: int | None  # bytes free where it runs (`resources.available_bytes`)
+  where: str
+  compiles: int  # programs compiled to find `chunk` (1 when the whole sweep fits)
+
+  @property
+  def bytes_per_run(self) -> float | None:
+    return None if self.bytes_per_call is None else self.bytes_per_call / self.chunk
+
+
+def _rows(tree, start: int, size: int, total: int):
+  """Rows start .. start + size − 1 of a batched pytree, indices past the end clamped to
+  the last row (padding a final chunk with copies of the last run)."""
+  index = np.minimum(np.arange(start, start + size), total - 1)
+  return jax.tree.map(lambda x: x[index], tree)
+
+
+def planned_sweep(train, sweep: Sweep, *, available: int | None = None, where: str | None = None,
+                  headroom: float = 0.9, keep_runs: int | None = None,
+                  report: Callable[[str], None] | None = None):
+  """`timed_sweep`, split into calls of `chunk` runs when the whole batch would not fit.
+
+  The program is compiled for all B runs first and XLA's memory analysis read
+  (`resources.compiled_memory_bytes`, before anything is allocated). If its peak estimate
+  exceeds ``headroom × available``, the chunk shrinks in proportion (memory is nearly
+  linear in the batch, the rest is fixed) and is compiled again, until it fits; the
+  chunk's one program then runs ceil(B / chunk) times. Padding the last call with copies
+  of the last run keeps one shape, and copies change nothing that depends on the batch
+  (the capacity bucket is the batch's largest dictionary). Results equal `run_sweep`'s to
+  float rounding (XLA may vectorise a reduction differently at another batch size; a
+  chaotic learning run can then diverge from it, docs/results.md "The same cell in two
+  programs").
+
+  Args:
+    available, where: bytes free and where (default: `resources.available_bytes()`).
+    headroom: the share of `available` one call may plan to use (XLA's estimate is a
+      lower bound of what the allocator needs).
+    keep_runs: keep the final states of the first `keep_runs` runs only (None: all), so a
+      study of 100 big states does not copy them all to the host.
+    report: called with one line per compile (the plan as it is found).
+
+  Returns:
+    (states of the kept runs on the host, metrics [B, T] on the host,
+    {"compile_s", "run_s", "plan": SweepPlan}).
+
+  Raises:
+    ValueError: one run alone does not fit (before anything runs).
+  """
+  if not 0.0 < headroom <= 1.0:
+    raise ValueError(f"headroom must be in (0, 1], got {headroom}")
+  if available is None:
+    from dpp_jax.resources import available_bytes
+
+    available, found = available_bytes()
+    where = where or found
+  from dpp_jax.resources import compiled_memory_bytes
+
+  fn, total, chunk, compiles, compile_s = jax.jit(jax.vmap(train)), sweep.size, sweep.size, 0, 0.0
+  while True:
+    start = time.perf_counter()
+    compiled = fn.lower(_rows(sweep.keys, 0, chunk, total), _rows(sweep.hparams, 0, chunk, total)).compile()
+    compile_s += time.perf_counter() - start
+    compiles += 1
+    peak = compiled_memory_bytes(compiled).get("peak_estimate")
+    budget = None if available is None else headroom * available
+    if report is not None:
+      report(f"compiled for {chunk} runs in {time.perf_counter() - start:.1f}s: XLA's estimate "
+             f"{'unknown' if peak is None else f'{peak / 2**30:.3g} GiB'}"
+             + ("" if budget is None else f" of {budget / 2**30:.3g} GiB planned ({where})"))
+    if budget is None or peak is None or peak <= budget:
+      break
+    if chunk == 1:
+      raise ValueError(f"one run needs {peak / 2**30:.3g} GiB by XLA's estimate, more than {headroom:g} × "
+                       f"{available / 2**30:.3g} GiB of {where or 'memory'}: lower the capacity, T, I or J")
+    chunk = max(1, min(chunk - 1, int(chunk * budget / peak)))
+  calls = -(-total // chunk)
+  keep = total if keep_runs is None else max(0, min(int(keep_runs), total))
+  kept, parts, run_s = [], [], 0.0
+  for call in range(calls):
+    first = call * chunk
+    start = time.perf_counter()
+    states, metrics = jax.block_until_ready(compiled(_rows(sweep.keys, first, chunk, total),
+                                                     _rows(sweep.hparams, first, chunk, total)))
+    run_s += time.perf_counter() - start
+    real = min(chunk, total - first)
+    parts.append({k: np.asarray(v)[:real] for k, v in metrics.items()})
+    if first < keep:
+      kept.append(jax.device_get(jax.tree.map(lambda x: x[:min(real, keep - first)], states)))
+    del states
+  metrics = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+  states = jax.tree.map(lambda *xs: np.concatenate(xs), *kept) if kept else None
+  plan = SweepPlan(runs=total, chunk=chunk, calls=calls, bytes_per_call=peak, available=available,
+                   where=where or "", compiles=compiles)
+  return states, metrics, dict(compile_s=compile_s, run_s=run_s, plan=plan)
+
+
 def select_run(tree, index: int):
   """The `index`-th run of a batched pytree (sweep states, metrics or hparams)."""
   return jax.tree.map(lambda x: x[index], tree)

@@ -45,7 +45,7 @@ import envs_mjx  # noqa: E402
 from dpp_jax.learners import make_learner  # noqa: E402
 from dpp_jax.presets import get_preset  # noqa: E402
 from dpp_jax.results import band_curves, device_name, plot_band_panels, pyplot, summarise_runs, write_json  # noqa: E402
-from dpp_jax.sweep import make_sweep, run_sweep  # noqa: E402
+from dpp_jax.sweep import make_sweep, planned_sweep, run_sweep  # noqa: E402
 from dpp_jax.train import make_trainer, rollout  # noqa: E402
 
 SMALL = dict(dofs="2,5", seeds=3, iterations=6, values_eta="0.001,0.01,0.1", values_tol="0.05,0.2,1")
@@ -68,23 +68,26 @@ def build(algo: str, dof: int, preset_name: str, angles: str, kinematics: str, i
   return preset, cfg, env, learner
 
 
-def timed_sweep(trainer, sweep):
-  """One vmapped call over the sweep: (states, metrics, {seconds, compile_s, run_s}).
+def timed_sweep(trainer, sweep, keep_runs: int | None = None, memory_gb: float | None = None):
+  """The sweep's runs: (states of the first `keep_runs`, metrics, timing and memory).
 
-  On one device the program is compiled ahead of time, so compilation and the run are
-  timed apart; over several devices only the total is measured."""
+  On one device `dpp_jax.sweep.planned_sweep` compiles ahead of time (compilation and run
+  timed apart) and splits the runs into calls that fit the device's memory, by XLA's
+  estimate; over several devices the batch is sharded and only the total is measured."""
   start = time.perf_counter()
   if jax.device_count() > 1:
     states, metrics = run_sweep(trainer.train, sweep, shard=True)  # split over devices
     metrics = jax.device_get(metrics)
     total = time.perf_counter() - start
-    return states, metrics, dict(seconds=total, compile_s=None, run_s=None)
-  compiled = jax.jit(jax.vmap(trainer.train)).lower(sweep.keys, sweep.hparams).compile()
-  compiled_at = time.perf_counter()
-  states, metrics = compiled(sweep.keys, sweep.hparams)
-  metrics = jax.device_get(metrics)
-  end = time.perf_counter()
-  return states, metrics, dict(seconds=end - start, compile_s=compiled_at - start, run_s=end - compiled_at)
+    return states, metrics, dict(seconds=total, compile_s=None, run_s=None, chunk=sweep.size, calls=1,
+                                 bytes_per_run=None)
+  available = None if memory_gb is None else int(memory_gb * 2**30)
+  states, metrics, info = planned_sweep(trainer.train, sweep, keep_runs=keep_runs, available=available,
+                                        where=None if memory_gb is None else "--memory-gb",
+                                        report=lambda line: print(f"   {line}", flush=True))
+  plan = info["plan"]
+  return states, metrics, dict(seconds=time.perf_counter() - start, compile_s=info["compile_s"], run_s=info["run_s"],
+                               chunk=plan.chunk, calls=plan.calls, bytes_per_run=plan.bytes_per_run)
 
 
 def greedy_trajectories(env, learner, num_steps: int, states, hparams, runs: int):
@@ -142,15 +145,20 @@ def print_row(row: dict):
   first = "-" if row["first_success_mean"] is None else f"{row['first_success_mean']:.1f}"
   print(f"{row['label']:>22} {row['runs']:>4} {row['success_ever']:>5.2f} {row['success_final']:>5.2f} {first:>6} "
         f"{row['dict_final_mean']:>7.1f} {row['dictionary_full_runs']:>4} {row['best_test_reward_median']:>9.2f} "
-        f"{row['test_reward_final_median']:>9.2f} {row['seconds']:>7.1f} {_opt(row['compile_s']):>7} {_opt(row['run_s']):>7}",
+        f"{row['test_reward_final_median']:>9.2f} {row['seconds']:>7.1f} {_opt(row['compile_s']):>7} {_opt(row['run_s']):>7} "
+        f"{_mb(row.get('bytes_per_run')):>7} {row.get('calls') or '-':>5}",
         flush=True)
+
+
+def _mb(nbytes):
+  return "-" if nbytes is None else f"{nbytes / 2**20:.0f}"
 
 
 def _opt(seconds):
   return "-" if seconds is None else f"{seconds:.1f}"
 
 
-HEADER = f"{'run group':>22} {'runs':>4} {'ever':>5} {'final':>5} {'first':>6} {'dict':>7} {'full':>4} {'best r':>9} {'final r':>9} {'s':>7} {'compile':>7} {'run':>7}"
+HEADER = f"{'run group':>22} {'runs':>4} {'ever':>5} {'final':>5} {'first':>6} {'dict':>7} {'full':>4} {'best r':>9} {'final r':>9} {'s':>7} {'compile':>7} {'run':>7} {'MB/run':>7} {'calls':>5}"
 
 
 def base_row(study, args, preset, cfg, env, learner, timing):
@@ -168,7 +176,7 @@ def study_dof(args):
       preset, cfg, env, learner = build(algo, dof, args.preset, args.angles, args.kinematics, args.iterations)
       trainer = make_trainer(env, learner, cfg)
       sweep = make_sweep(preset.hparams, seeds=range(args.seed_offset, args.seed_offset + args.seeds))
-      states, metrics, timing = timed_sweep(trainer, sweep)
+      states, metrics, timing = timed_sweep(trainer, sweep, keep_runs=min(args.seeds, 10), memory_gb=args.memory_gb)
       seeds = list(range(args.seed_offset, args.seed_offset + args.seeds))
       row = dict(base_row("dof", args, preset, cfg, env, learner, timing), label=f"{algo} {dof} DOF", algo=algo, dof=dof,
                  seeds=seeds, **summarise_runs(metrics), curves=curves(metrics))
@@ -298,7 +306,7 @@ def study_grid(args, name: str, values: list[float]):
   preset, cfg, env, learner = build("kdpp", args.dof, args.preset, args.angles, args.kinematics, args.iterations)
   trainer = make_trainer(env, learner, cfg)
   sweep = make_sweep(preset.hparams, seeds=range(args.seed_offset, args.seed_offset + args.seeds), grid={name: values})
-  _, metrics, timing = timed_sweep(trainer, sweep)
+  _, metrics, timing = timed_sweep(trainer, sweep, keep_runs=0, memory_gb=args.memory_gb)
   field = np.asarray(getattr(sweep.host_hparams, name))
   rows, groups = [], {f"KDPP {args.dof} DOF": {}}
   for value in values:
@@ -334,6 +342,8 @@ def main(argv=None):
   p.add_argument("--angles", default="relative")
   p.add_argument("--kinematics", default="mjx")
   p.add_argument("--iterations", type=int, default=None, help="override T")
+  p.add_argument("--memory-gb", type=float, default=None,
+                 help="plan each cell's calls for this much device memory (default: what the device reports)")
   p.add_argument("--small", action="store_true", help="the CI-sized version (few seeds, short runs)")
   p.add_argument("--inputs", default=None, help="merge: comma list of dof study output folders")
   p.add_argument("--out", default="docs/results/ch5")

@@ -10,6 +10,8 @@
 #   RHO_DOFS=10 RHO_ANGLES=relative RHO_A=3 RHO_S=0.7 RHO_TOL=0.1 RHO_SEEDS=100 RHO_OFFSET=300 \
 #     bash scripts/gpu_run.sh reading_rho_s   # issue 15: the `reading` preset's rows at 100 runs (session 14 ran 30-50;
 #     RHO_DOFS=20 RHO_S=1.5 RHO_TOL=0.05, RHO_DOFS=40 RHO_S=2 RHO_TOL=0.05 likewise; 40 DOF x 100 may need 2 calls)
+#   bash scripts/gpu_run.sh fig5_2   # issue 19: the whole Fig. 5.2 grid (5 n x 3 algorithms x 100 runs) in one call;
+#     GRID_DOFS / GRID_ALGOS take a part of it if the whole does not finish in 590 s
 #   READING_DOFS=20 READING_SEEDS=25 bash scripts/gpu_run.sh reading_kdpp   # issue 15; 200 runs at 20 DOF need
 #       107 GiB (session 13, out of an H100's memory): 25 seeds x 2 action widths = 50 runs fit
 #   CAP_TUNED_S=200 bash scripts/gpu_run.sh ch5_20_kdpp bench_pref finger cap_tuned   # issue 2; hand timings
@@ -53,6 +55,10 @@ for s in "$@"; do
   case $s in
     bench40) stage bench40 100 python3 scripts/bench.py --dofs 40 --batch 1 --kinematics analytic \
                --pref-states 50000 --pref-capacity 1024,4096 --json /tmp/res/bench_gpu_40.json ;;
+    # issue 19, item 4: Fig. 5.2 complete; each cell's 100 runs split into calls that fit the card
+    # (sweep.planned_sweep, by XLA's memory estimate), compile and run timed apart, MB per run in each row.
+    fig5_2) stage fig5_2 590 "${CH5[@]}" --dofs "${GRID_DOFS:-2,5,10,20,40}" --algos "${GRID_ALGOS:-kdpp,klspi,klspe}" \
+              --out /tmp/res/fig5_2$S ;;
     ch5_40) stage ch5_40 420 "${CH5[@]}" --dofs 40 --out /tmp/res/ch5_40$S ;;
     ch5_20) stage ch5_20 330 "${CH5[@]}" --dofs 20 --out /tmp/res/ch5_20$S ;;
     ch5_20_kdpp) stage ch5_20_kdpp 100 "${CH5[@]}" --dofs 20 --algos kdpp --out /tmp/res/ch5_20_kdpp$S ;;

@@ -40,9 +40,20 @@ def test_dof_study_small_runs_all_three_kernel_learners(dof_study):
     assert len(r["curves"]["test_reward"]["mean"]) == 3
     assert len(r["curves"]["bellman_error"]["mean"]) == 3
     assert 1 <= r["dict_final_mean"] <= r["capacity"]
+    assert (r["chunk"], r["calls"]) == (2, 1) and r["bytes_per_run"] > 0 and r["compile_s"] > 0
   for figure in ("fig5_2_reward", "fig5_3_success", "fig5_3_trajectories", "fig5_4_dictionary", "fig5_8_bellman"):
     assert (out / f"{figure}_thesis_relative.png").stat().st_size > 1000, figure
   assert "klspe 2 DOF" in stdout
+
+
+def test_dof_study_splits_a_cell_that_does_not_fit_the_memory(dof_study, tmp_path):
+  """--memory-gb below two runs' need (XLA's estimate, from the study above): two calls of one run."""
+  kdpp = json.loads((dof_study[0] / "dof.json").read_text())[0]
+  memory_gb = 1.5 * kdpp["bytes_per_run"] / 0.9 / 2**30
+  out, stdout = run_study(tmp_path, "dof", "--dofs", "2", "--algos", "kdpp", "--memory-gb", f"{memory_gb:.6g}")
+  row, = json.loads((out / "dof.json").read_text())
+  assert (row["chunk"], row["calls"], row["runs"]) == (1, 2, 2)
+  assert "compiled for 2 runs" in stdout and "compiled for 1 runs" in stdout
 
 
 def test_tol_study_small_reports_sizes_per_run_under_one_capacity(tmp_path):

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from dpp_jax.hparams import HParams
-from dpp_jax.sweep import (compile_chunked, compile_programs, config_sweep, make_sweep, parse_grid, split_by_grid,
-                           timed_sweep)
+from dpp_jax.resources import compiled_memory_bytes
+from dpp_jax.sweep import (compile_chunked, compile_programs, config_sweep, make_sweep, parse_grid, planned_sweep,
+                           split_by_grid, timed_sweep)
 
 
 def test_grid_entries_multiply_and_tied_names_share_values():
@@ -84,3 +85,39 @@ def test_compile_programs_compiles_each_lowering_and_reports_its_seconds():
   np.testing.assert_array_equal(programs["square"].executable(x), [0, 1, 4])
   p = programs["double"]
   assert p.compile_s == pytest.approx(p.lower_s + p.xla_s) and p.lower_s >= 0 and p.xla_s >= 0
+
+
+def big_state_train(key, hparams):
+  """A run whose output state is 256 KB, so a batch's memory grows with its size."""
+  x = jax.random.uniform(key, (256, 256)) * hparams.eta
+  return x, dict(test_reward=jnp.cumsum(x[:, :4].sum(0)))
+
+
+def test_planned_sweep_splits_what_does_not_fit_and_returns_the_same_runs():
+  sweep = make_sweep(HParams(eta=2.0), seeds=range(7))
+  states, expected = jax.jit(jax.vmap(big_state_train))(sweep.keys, sweep.hparams)
+  whole = compiled_memory_bytes(jax.jit(jax.vmap(big_state_train)).lower(sweep.keys, sweep.hparams).compile())
+  assert whole["peak_estimate"] > 7 * 256 * 256 * 4  # the states alone
+  # Everything fits: one compile, one call.
+  _, metrics, info = planned_sweep(big_state_train, sweep, available=10 * whole["peak_estimate"], where="test")
+  assert (info["plan"].chunk, info["plan"].calls, info["plan"].compiles) == (7, 1, 1)
+  np.testing.assert_array_equal(metrics["test_reward"], expected["test_reward"])
+  # A third of it: split into calls of at most 3 runs, the last one padded; the same results.
+  lines = []
+  kept, metrics, info = planned_sweep(big_state_train, sweep, available=whole["peak_estimate"] // 3, where="test",
+                                      keep_runs=4, report=lines.append)
+  plan = info["plan"]
+  assert plan.chunk <= 3 and plan.calls == -(-7 // plan.chunk) and plan.compiles >= 2 and len(lines) == plan.compiles
+  assert plan.bytes_per_call <= 0.9 * plan.available and plan.bytes_per_run == plan.bytes_per_call / plan.chunk
+  # Another batch size may vectorise the sum differently: equal to rounding.
+  np.testing.assert_allclose(metrics["test_reward"], expected["test_reward"], rtol=1e-6)
+  assert kept.shape == (4, 256, 256)
+  np.testing.assert_array_equal(kept, np.asarray(states)[:4])
+
+
+def test_planned_sweep_refuses_a_run_that_alone_does_not_fit_before_running_it():
+  sweep = make_sweep(HParams(eta=2.0), seeds=range(2))
+  with pytest.raises(ValueError, match="one run needs .* of test memory"):
+    planned_sweep(big_state_train, sweep, available=1000, where="test memory")
+  with pytest.raises(ValueError, match="headroom must be in"):
+    planned_sweep(big_state_train, sweep, headroom=0.0)
