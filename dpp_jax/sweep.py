@@ -273,6 +273,8 @@ def planned_sweep(train, sweep: Sweep, *, available: int | None = None, where: s
   """
   if not 0.0 < headroom <= 1.0:
     raise ValueError(f"headroom must be in (0, 1], got {headroom}")
+  if available is not None and available <= 0:
+    raise ValueError(f"available must be a positive number of bytes, got {available}")
   if available is None:
     from dpp_jax.resources import available_bytes
 

@@ -121,3 +121,5 @@ def test_planned_sweep_refuses_a_run_that_alone_does_not_fit_before_running_it()
     planned_sweep(big_state_train, sweep, available=1000, where="test memory")
   with pytest.raises(ValueError, match="headroom must be in"):
     planned_sweep(big_state_train, sweep, headroom=0.0)
+  with pytest.raises(ValueError, match="available must be a positive"):
+    planned_sweep(big_state_train, sweep, available=0)
