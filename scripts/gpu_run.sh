@@ -10,6 +10,7 @@
 #   RHO_DOFS=10 RHO_ANGLES=relative RHO_A=3 RHO_S=0.7 RHO_TOL=0.1 RHO_SEEDS=100 RHO_OFFSET=300 \
 #     bash scripts/gpu_run.sh reading_rho_s   # issue 15: the `reading` preset's rows at 100 runs (session 14 ran 30-50;
 #     RHO_DOFS=20 RHO_S=1.5 RHO_TOL=0.05, RHO_DOFS=40 RHO_S=2 RHO_TOL=0.05 likewise; 40 DOF x 100 may need 2 calls)
+#   DEEP_DOFS=20,40 DEEP_SEEDS=10-29 bash scripts/gpu_run.sh deep deep_bench   # issue 18: relative angles from 20 DOF; speed at 40
 #   bash scripts/gpu_run.sh fig5_2   # issue 19: the whole Fig. 5.2 grid (5 n x 3 algorithms x 100 runs) in one call;
 #     GRID_DOFS / GRID_ALGOS take a part of it if the whole does not finish in 590 s
 #   READING_DOFS=20 READING_SEEDS=25 bash scripts/gpu_run.sh reading_kdpp   # issue 15; 200 runs at 20 DOF need
@@ -77,6 +78,8 @@ for s in "$@"; do
     cap) stage cap 170 python3 scripts/cap_study.py --no-policies --out /tmp/res/cap ;;
     cap_tuned) stage cap_tuned 170 python3 scripts/cap_study.py --no-policies --preset default --eta 10 \
                  --eta-explore 10 --state-bandwidth 2 --reps "${CAP_REPS:-5}" --out /tmp/res/cap_tuned ;;
+    deep_bench) stage deep_bench 300 python3 scripts/deep_dpp_study.py bench --dof 40 --batch 1,100 --iterations 2 \
+                  --max-run-gb 60 --json /tmp/res/deep_bench_gpu.json ;;  # issue 18: n = 40, 1 and 100 runs beside KDPP
     deep) stage deep 400 python3 scripts/deep_dpp_study.py compare --dofs "${DEEP_DOFS:-5,10,20,40}" \
             --seeds "${DEEP_SEEDS:-10-29}" --out /tmp/res/deep ;;  # docs/deep_dpp.md; needs optax (a wheel in .whl)
     # relative angles: with absolute ones no rollout can succeed from 20 DOF on
