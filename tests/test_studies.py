@@ -46,6 +46,7 @@ def test_dof_study_small_runs_all_three_kernel_learners(dof_study):
   assert "klspe 2 DOF" in stdout
 
 
+@pytest.mark.slow  # ~35 s; the split itself: tests/test_sweep.py (planned_sweep)
 def test_dof_study_splits_a_cell_that_does_not_fit_the_memory(dof_study, tmp_path):
   """--memory-gb below two runs' need (XLA's estimate, from the study above): two calls of one run."""
   kdpp = json.loads((dof_study[0] / "dof.json").read_text())[0]
