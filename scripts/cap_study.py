@@ -142,7 +142,8 @@ def parse_args(argv=None):
   p.add_argument("--tsne-points", type=int, default=None, help="states in the t-SNE map (2000; 0 skips it)")
   p.add_argument("--seed-offset", type=int, default=0, help="seeds are seed_offset + range(reps)")
   p.add_argument("--preset", default="thesis-literal", choices=["thesis-literal", "thesis", "default"],
-                 help="base settings (dpp_jax.presets, the n >= 20 row); the flags below override them")
+                 help="base settings (dpp_jax.presets, the n >= 20 row; `thesis`: lambda = sigma^2 with the cap's own "
+                      "rho_a = 1, dpp_jax.studies.cap.study_hparams); the flags below override them")
   p.add_argument("--prior", default=None, choices=["zero", "mean"], help="KDPP prior (thesis preset: zero)")
   p.add_argument("--eta", type=float, default=None, help="η (thesis 0.01)")
   p.add_argument("--eta-explore", type=float, default=None, help="η_explore (0.01)")

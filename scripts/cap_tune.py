@@ -35,9 +35,8 @@ import numpy as np  # noqa: E402
 
 from dpp_jax.env import StepOnce  # noqa: E402
 from dpp_jax.learners import kdpp  # noqa: E402
-from dpp_jax.presets import get_preset  # noqa: E402
 from dpp_jax.results import device_name, write_json  # noqa: E402
-from dpp_jax.studies.cap import learner_settings, tune_rows  # noqa: E402
+from dpp_jax.studies.cap import learner_settings, study_hparams, tune_rows  # noqa: E402
 from dpp_jax.sweep import config_sweep, parse_grid, timed_sweep  # noqa: E402
 from dpp_jax.train import TrainConfig, make_trainer  # noqa: E402
 from envs_mjx.hand_tasks import cap_params, task_env  # noqa: E402
@@ -78,7 +77,7 @@ def parse_args(argv=None):
     args.configs = parse_grid(args.grid)
     args.seed_list = list(range(args.seed_offset, args.seed_offset + args.seeds))
     # the n >= 20 row: I = 10 as in §5.3.1
-    args.base_hparams = get_preset(args.preset, 20).hparams
+    args.base_hparams = study_hparams(args.preset)
     args.sweep = config_sweep(args.base_hparams, args.configs, args.seed_list)
   except ValueError as e:  # before anything compiles
     p.error(str(e))

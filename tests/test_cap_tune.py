@@ -40,3 +40,19 @@ def test_the_cap_rotation_is_read_from_the_telescoping_rewards():
   reward = np.radians([[10.0, 20.0, -5.0]]) * 2.0  # reward_scale 2
   np.testing.assert_allclose(rotation_degrees(reward.sum(-1), 2.0), [25.0])
   np.testing.assert_allclose(cumulative_rotation(reward, 2.0), [[0.0, 10.0, 30.0, 25.0]])
+
+
+def test_the_thesis_reading_keeps_the_caps_own_action_width():
+  """ρ_a = 1/0.0875 is the reacher's radian increments; on the cap's valve commands the
+  `thesis` reading keeps ρ_a = 1 and changes the ridge only."""
+  from dpp_jax.presets import RAW_RADIAN_ACTION_BANDWIDTH, get_preset
+  from dpp_jax.studies.cap import learner_settings, study_hparams
+  from dpp_jax.train import TrainConfig
+
+  assert get_preset("thesis", 20).hparams.action_bandwidth == pytest.approx(RAW_RADIAN_ACTION_BANDWIDTH)
+  thesis, literal = study_hparams("thesis"), study_hparams("thesis-literal")
+  assert thesis == literal and thesis.action_bandwidth == 1.0
+  config = TrainConfig(iterations=10, rollouts=10, steps=50)
+  assert learner_settings("thesis", config)["regularizer"] == "sigma2"
+  assert learner_settings("thesis-literal", config)["regularizer"] == "sigma2_n"
+  assert study_hparams("thesis", eta=10.0).eta == 10.0

@@ -60,8 +60,15 @@ class Variant(NamedTuple):
 
 def study_hparams(preset: str, **overrides) -> HParams:
   """The preset's values in the n ≥ 20 row (thesis: §5.2.1's, TOL 0.05, as I = 10), with
-  the `overrides` that are not None."""
+  the `overrides` that are not None.
+
+  The `thesis` reading's ρ_a = 1/0.0875 is ρ = 1 rad on the reacher's joint increments
+  (`presets.RAW_RADIAN_ACTION_BANDWIDTH`); the cap's actions are valve commands, on which
+  it has no meaning, so here `thesis` keeps the literal ρ_a = 1 on their encoding and
+  differs from `thesis-literal` in the ridge λ = σ² only (eqs. 5.1–5.3)."""
   hp = get_preset(preset, 20).hparams
+  if preset == "thesis":
+    hp = hp._replace(action_bandwidth=get_preset("thesis-literal", 20).hparams.action_bandwidth)
   return hp._replace(**{k: v for k, v in overrides.items() if v is not None})
 
 
