@@ -11,6 +11,7 @@
 #     bash scripts/gpu_run.sh reading_rho_s   # issue 15: the `reading` preset's rows at 100 runs (session 14 ran 30-50;
 #     RHO_DOFS=20 RHO_S=1.5 RHO_TOL=0.05, RHO_DOFS=40 RHO_S=2 RHO_TOL=0.05 likewise; 40 DOF x 100 may need 2 calls)
 #   DEEP_DOFS=20,40 DEEP_SEEDS=10-29 bash scripts/gpu_run.sh deep deep_bench   # issue 18: relative angles from 20 DOF; speed at 40
+#   bash scripts/gpu_run.sh cap_thesis   # issue 15: the cap under the thesis reading, 10 fresh seeds per variant
 #   bash scripts/gpu_run.sh fig5_2   # issue 19: the whole Fig. 5.2 grid (5 n x 3 algorithms x 100 runs) in one call;
 #     GRID_DOFS / GRID_ALGOS take a part of it if the whole does not finish in 590 s
 #   READING_DOFS=20 READING_SEEDS=25 bash scripts/gpu_run.sh reading_kdpp   # issue 15; 200 runs at 20 DOF need
@@ -76,6 +77,9 @@ for s in "$@"; do
     finger) stage finger 170 python3 scripts/finger_study.py --solver dual --sequential --out /tmp/res/finger \
               --save-checkpoint /tmp/ckpt/finger ;;
     cap) stage cap 170 python3 scripts/cap_study.py --no-policies --out /tmp/res/cap ;;
+    # issue 15, item 4: the cap under the `thesis` reading (lambda = sigma^2) on 10 fresh seeds per variant
+    cap_thesis) stage cap_thesis 300 python3 scripts/cap_study.py --no-policies --preset thesis --reps "${CAP_REPS:-10}" \
+                  --seed-offset "${CAP_OFFSET:-100}" --tsne-points 0 --out /tmp/res/cap_thesis ;;
     cap_tuned) stage cap_tuned 170 python3 scripts/cap_study.py --no-policies --preset default --eta 10 \
                  --eta-explore 10 --state-bandwidth 2 --reps "${CAP_REPS:-5}" --out /tmp/res/cap_tuned ;;
     deep_bench) stage deep_bench 300 python3 scripts/deep_dpp_study.py bench --dof 40 --batch 1,100 --iterations 2 \
