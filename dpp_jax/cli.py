@@ -41,7 +41,7 @@ from dpp_jax import checkpoint as ckpt  # noqa: E402
 from dpp_jax import learners as learner_registry  # noqa: E402
 from dpp_jax.hparams import HParams, check_hparams_shapes  # noqa: E402
 from dpp_jax.learners.base import check_swept_fields  # noqa: E402
-from dpp_jax.presets import default_preset_name, env_preset, library_default_preset  # noqa: E402
+from dpp_jax.presets import default_preset_name, env_preset, library_default_preset, reading_angles  # noqa: E402
 from dpp_jax.progress import LinePrinter, ProgressBar, wants_bar  # noqa: E402
 from dpp_jax.resources import check_run_fits  # noqa: E402
 from dpp_jax.results import metrics_rows, plot_learning_curves, write_csv, write_json  # noqa: E402
@@ -334,6 +334,15 @@ def _prepare(args, argv) -> _Run:
   return _Run(preset, train_cfg, sweep, env, learner)
 
 
+def _angles_note(args) -> str | None:
+  """A note when the `reading` preset runs the reacher in another angle convention than its
+  row for n was chosen with (`presets.reading_angles`), else None."""
+  if args.env != "reacher" or _preset_name(args) != "reading" or args.angles == reading_angles(args.dof):
+    return None
+  return (f"the `reading` preset's {args.dof}-DOF row was chosen with --angles {reading_angles(args.dof)} "
+          f"(docs/results.md); this run has --angles {args.angles}")
+
+
 def _announce(args, run: _Run, checkpointer, resumed) -> None:
   if args.quiet:
     return
@@ -342,6 +351,9 @@ def _announce(args, run: _Run, checkpointer, resumed) -> None:
         f"(T={cfg.iterations}, I={cfg.rollouts}, J={cfg.steps}), devices: {jax.devices()}")
   if resumed is not None:
     print(f"dpp-train: resuming from iteration {resumed.step} in {checkpointer.directory}")
+  note = _angles_note(args)
+  if note:
+    print(f"dpp-train: note: {note}", file=sys.stderr)
   print("dpp-train: compiling the training program (XLA); the first progress comes after it", flush=True)
 
 

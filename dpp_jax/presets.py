@@ -74,6 +74,13 @@ READING_ROWS = (
 )
 
 
+def reading_angles(dof: int) -> str:
+  """The reacher's angle convention `READING_ROWS`' row for n was chosen with: absolute at
+  n ≤ 5 (the 2-DOF target is out of reach with relative angles), relative from 10 on (with
+  absolute ones no rollout can succeed from 20 DOF on)."""
+  return "absolute" if dof <= 5 else "relative"
+
+
 def reading_preset(dof: int) -> Preset:
   """`thesis` (λ = σ², zero prior, §5.2.1's γ, σ, η, T, I, J) with ρ_s, TOL, ρ_a and the
   capacity of `READING_ROWS` for n: TOL departs from the stated 0.025 at n = 5 and 10 (a

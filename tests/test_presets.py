@@ -95,3 +95,16 @@ def test_reading_keeps_what_it_learns_at_two_dof_where_the_thesis_widths_do_not(
   final = np.asarray(metrics["success"])[:, -1].reshape(2, 4).sum(axis=1)
   assert final[0] >= 3 and final[0] > final[1], final
   assert np.asarray(metrics["dictionary_size"])[:4, -1].max() < 120
+
+
+@pytest.mark.parametrize("argv, note", [
+  (["--preset", "reading", "--dof", "2"], "2-DOF row was chosen with --angles absolute"),
+  (["--preset", "reading", "--dof", "10", "--angles", "absolute"], "10-DOF row was chosen with --angles relative"),
+  (["--preset", "reading", "--dof", "2", "--angles", "absolute"], None),
+  (["--preset", "thesis", "--dof", "2"], None),
+  (["--env", "pendulum"], None)])
+def test_the_cli_notes_a_reading_row_run_in_the_other_angle_convention(argv, note):
+  from dpp_jax import cli
+
+  got = cli._angles_note(cli.build_parser().parse_args(argv))
+  assert got == note if note is None else note in got
