@@ -67,7 +67,7 @@ _ADDED_META_FIELDS = {
   "hparams.learning_rate": HParams._field_defaults["learning_rate"],  # one per run in a sweep
 }
 _ADDED_LEARNER_FIELDS = {  # learner_config.type -> {field: value before it existed}
-  "KernelConfig": {"regularizer": "sigma2_n", "ridge_centre": "zero"},
+  "KernelConfig": {"regularizer": "sigma2_n", "ridge_centre": "zero", "min_pivot_ratio": 0.0},
   "LUDPPConfig": {"solver": "primal", "block": 2048},
 }
 # Fields that change how a fit is computed, not what it computes (the state's shapes are the

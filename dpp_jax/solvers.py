@@ -66,8 +66,17 @@ def _masked_system(matrix, rhs, mask, reg, penalty):
   return a, rhs * used, used
 
 
+def pivot_ratio(pivots, used):
+  """min / max of the used features' pivots (|·|), 1 when none is used: a lower bound on
+  1/cond of the factored matrix (for a Cholesky factor pass diag(L)², for LU |diag(U)|)."""
+  p = jnp.abs(pivots)
+  largest = jnp.max(jnp.where(used > 0, p, 0.0))
+  smallest = jnp.min(jnp.where(used > 0, p, jnp.inf))
+  return jnp.where(largest > 0, smallest / jnp.maximum(largest, jnp.finfo(p.dtype).tiny), 1.0)
+
+
 def masked_solve(matrix, rhs, mask=None, reg=0.0, *, penalty=None, symmetric: bool = True,
-                 jitter_levels=JITTER_LEVELS) -> Solution:
+                 jitter_levels=JITTER_LEVELS, min_pivot_ratio: float = 0.0) -> Solution:
   """x = (A + reg·P)⁻¹ b restricted to the `mask`ed features, x = 0 on the others.
 
   The one masked solve of the library: the ridge regressions (eq. 3.23, Alg. 4 lines
@@ -88,6 +97,11 @@ def masked_solve(matrix, rhs, mask=None, reg=0.0, *, penalty=None, symmetric: bo
     penalty: optional [M, M] P (default I; K_DD for the subset-of-regressors ridge).
     symmetric: Cholesky (A + λP symmetric positive definite) or LU with pivoting.
     jitter_levels: static tuple of relative jitter levels, the first tried first.
+    min_pivot_ratio: static; > 0 also retries a finite solve whose factor's `pivot_ratio`
+      is below it (a numerically singular system that the factorisation happened to get
+      through: float32 Cholesky does on the GPU where the CPU's fails, docs/results.md).
+      0 (default): finiteness alone decides, the solve is the plain `spd_solve` /
+      `jnp.linalg.solve`.
 
   Returns:
     `Solution(x [M], jitter [])`.
@@ -97,18 +111,28 @@ def masked_solve(matrix, rhs, mask=None, reg=0.0, *, penalty=None, symmetric: bo
   levels = jnp.asarray(jitter_levels, a.dtype)
 
   def attempt(level):
+    """(x, accepted) of the system jittered at `level`."""
     aj = a + (level * scale) * jnp.diag(used)
-    return spd_solve(aj, b) if symmetric else jnp.linalg.solve(aj, b)
+    if min_pivot_ratio <= 0:
+      x = spd_solve(aj, b) if symmetric else jnp.linalg.solve(aj, b)
+      return x, jnp.all(jnp.isfinite(x))
+    if symmetric:
+      factor = jnp.linalg.cholesky(aj)
+      x, pivots = jsl.cho_solve((factor, True), b), jnp.diagonal(factor) ** 2
+    else:
+      lu, piv = jsl.lu_factor(aj)
+      x, pivots = jsl.lu_solve((lu, piv), b), jnp.diagonal(lu)
+    return x, jnp.all(jnp.isfinite(x)) & (pivot_ratio(pivots, used) >= min_pivot_ratio)
 
   def retry(carry):
-    k, _ = carry
-    return k + 1, attempt(levels[k + 1])
+    k, _, _ = carry
+    return (k + 1, *attempt(levels[k + 1]))
 
   def failed(carry):
-    k, x = carry
-    return (k + 1 < levels.shape[0]) & ~jnp.all(jnp.isfinite(x))
+    k, _, accepted = carry
+    return (k + 1 < levels.shape[0]) & ~accepted
 
-  k, x = jax.lax.while_loop(failed, retry, (jnp.zeros((), jnp.int32), attempt(levels[0])))
+  k, x, _ = jax.lax.while_loop(failed, retry, (jnp.zeros((), jnp.int32), *attempt(levels[0])))
   return Solution(x=x, jitter=levels[k])
 
 

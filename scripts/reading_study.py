@@ -63,6 +63,8 @@ def main(argv=None):
   p.add_argument("--save-metrics", help="directory: the per-iteration metrics of each static combination as .npz")
   for flag, field in HPARAM_FLAGS.items():
     p.add_argument(f"--{flag}", type=_float_list, default=None, help=f"{field} (comma list: vmapped grid)")
+  p.add_argument("--min-pivot-ratio", type=float, default=0.0,
+                 help="KernelConfig.min_pivot_ratio: retry a solve whose factor's pivot ratio is below it (0: off)")
   p.add_argument("--x64", action="store_true", help="run in float64 (is float32 what limits a reading?)")
   args = p.parse_args(argv)
   if args.markdown:
@@ -86,6 +88,8 @@ def main(argv=None):
       options["prior"] = prior
     if args.capacity:
       options["capacity"] = args.capacity
+    if args.min_pivot_ratio:
+      options["min_pivot_ratio"] = args.min_pivot_ratio
     env = envs_mjx.make_env("reacher", dof=dof, angles=angles, kinematics=args.kinematics)
     learner = make_learner(algo, env.spec, **options)
     sweep = make_sweep(preset.hparams, seeds=range(args.seed_offset, args.seed_offset + args.seeds), grid=grid)
@@ -100,7 +104,7 @@ def main(argv=None):
     rows = [dict(static, **row) for row in summarise_grid(metrics, sweep)]
     if args.save_metrics:
       os.makedirs(args.save_metrics, exist_ok=True)
-      name = f"{algo}_{dof}_{angles}_{regularizer}_{options['prior']}{'_prev' if centre == 'previous' else ''}_s{args.seed_offset}{'_x64' if args.x64 else ''}.npz"
+      name = f"{algo}_{dof}_{angles}_{regularizer}_{options['prior']}{'_prev' if centre == 'previous' else ''}_s{args.seed_offset}{'_x64' if args.x64 else ''}{f'_mp{args.min_pivot_ratio:g}' if args.min_pivot_ratio else ''}.npz"
       np.savez_compressed(os.path.join(args.save_metrics, name), seeds=np.asarray(sweep.seeds),
                           grid=json.dumps(sweep.grid), **{k: np.asarray(v) for k, v in metrics.items()})
     with open(args.json, "a") as f:

@@ -92,9 +92,30 @@ def test_incremental_gram_equals_full_recomputation(x64, window):
 
 
 @pytest.mark.parametrize("field,value", [("ridge_centre", "prev"), ("regularizer", "sigma"), ("prior", "max"),
-                                         ("ridge", "full"), ("gram", "none")])
+                                         ("ridge", "full"), ("gram", "none"), ("min_pivot_ratio", -0.1),
+                                         ("min_pivot_ratio", 1.0), ("min_pivot_ratio", "1e-6")])
 def test_unknown_kernel_options_are_refused_naming_the_field(field, value):
   from dpp_jax.learners.kernel import KernelConfig
 
   with pytest.raises(ValueError, match=f"{field} must be"):
     KernelConfig(**{field: value})
+
+
+def test_min_pivot_ratio_reaches_the_fits_solve():
+  """An unattainable floor (0.99: the pivots of a kernel Gram spread far more) makes every
+  fit's solve go through all the jitter levels; 0 leaves the levels to finiteness."""
+  from dpp_jax.solvers import JITTER_LEVELS
+
+  env = LineWorld()
+  hp = HParams(eta=0.7, gamma=0.9, sigma=0.2, tol=0.1, state_bandwidth=0.8, action_bandwidth=1.3).as_arrays()
+  rng = np.random.default_rng(0)
+  obs = rng.uniform(-1, 1, size=(30, 1))
+  batch = Transitions(jnp.asarray(obs, jnp.float32), jnp.asarray(rng.integers(0, 3, 30), jnp.int32),
+                      jnp.asarray(rng.normal(size=30), jnp.float32), jnp.asarray(obs + 0.1, jnp.float32))
+  jitter = {}
+  for floor in (0.0, 0.99):
+    learner = kdpp(env.spec, capacity=40, min_pivot_ratio=floor)
+    buffer = buffer_add(buffer_init(60, 1), batch)
+    _, metrics = learner.fit(learner.init(jax.random.PRNGKey(0), hp), buffer, batch, hp)
+    jitter[floor] = float(metrics["solve_jitter"])
+  assert jitter[0.0] == 0.0 and jitter[0.99] == pytest.approx(JITTER_LEVELS[-1])

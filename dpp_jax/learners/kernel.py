@@ -162,6 +162,13 @@ class KernelConfig:
       (docs/benchmarks.md) and costs a second copy to compile (33 → 147 s for the README's
       main job), which pays only for long or wide sweeps (``buckets=256``). `fit` itself
       always works at the capacity it was built for.
+    min_pivot_ratio: the solve's acceptance test beyond finiteness
+      (`solvers.masked_solve`): a factorisation whose smallest / largest pivot is below
+      it is retried at the next jitter level. 0 (default) accepts any finite solve. On
+      the GPU a float32 Cholesky of the 4096-slot KDPP system gets through at jitter 0
+      where the CPU's fails and moves to 1e-5–1e-4; the runs whose targets then diverged
+      took jitter 0 far more often (docs/results.md, "What makes the full dictionaries
+      diverge"). A library option, not in the thesis.
   """
 
   capacity: int = 1024
@@ -172,9 +179,14 @@ class KernelConfig:
   regularizer: Literal["sigma2_n", "sigma2"] = "sigma2_n"
   ridge_centre: Literal["zero", "previous"] = "zero"
   buckets: int = 1024
+  min_pivot_ratio: float = 0.0
 
   def __post_init__(self):
     check_positive_int("capacity", self.capacity)
+    if isinstance(self.min_pivot_ratio, bool) or not isinstance(self.min_pivot_ratio, (int, float)) or not (
+        0.0 <= self.min_pivot_ratio < 1.0):
+      raise ValueError(f"min_pivot_ratio must be a number in [0, 1) (0: finiteness alone accepts a solve), "
+                       f"got {self.min_pivot_ratio!r}")
     if isinstance(self.buckets, bool) or not isinstance(self.buckets, (int, np.integer)) or self.buckets < 0:
       raise ValueError(f"buckets must be an integer >= 0 (0: no capacity buckets), got {self.buckets!r}")
     if self.prior not in ("zero", "mean", "min"):
@@ -557,8 +569,9 @@ def solve(ks: KernelSpec, gram, phi_sum, sums: _Sums, offset, dictionary: Kernel
     pull = alpha_previous if penalty is None else jnp.matmul(penalty, alpha_previous, precision=HIGHEST)
     rhs = rhs + reg * pull
   if ks.lstd:
-    return masked_solve(gram - hp.gamma * sums.cross, rhs, dictionary.mask, reg, penalty=penalty, symmetric=False)
-  return masked_solve(gram, rhs, dictionary.mask, reg, penalty=penalty)
+    return masked_solve(gram - hp.gamma * sums.cross, rhs, dictionary.mask, reg, penalty=penalty, symmetric=False,
+                        min_pivot_ratio=ks.config.min_pivot_ratio)
+  return masked_solve(gram, rhs, dictionary.mask, reg, penalty=penalty, min_pivot_ratio=ks.config.min_pivot_ratio)
 
 
 def update(ks: KernelSpec, state: KernelState, alpha, offset, hp: HParams):
