@@ -280,31 +280,11 @@ def planned_sweep(train, sweep: Sweep, *, available: int | None = None, where: s
 
     available, found = available_bytes()
     where = where or found
-  from dpp_jax.resources import compiled_memory_bytes
-
-  fn, total, chunk, compiles, compile_s = jax.jit(jax.vmap(train)), sweep.size, sweep.size, 0, 0.0
-  while True:
-    start = time.perf_counter()
-    compiled = fn.lower(_rows(sweep.keys, 0, chunk, total), _rows(sweep.hparams, 0, chunk, total)).compile()
-    compile_s += time.perf_counter() - start
-    compiles += 1
-    peak = compiled_memory_bytes(compiled).get("peak_estimate")
-    budget = None if available is None else headroom * available
-    if report is not None:
-      report(f"compiled for {chunk} runs in {time.perf_counter() - start:.1f}s: XLA's estimate "
-             f"{'unknown' if peak is None else f'{peak / 2**30:.3g} GiB'}"
-             + ("" if budget is None else f" of {budget / 2**30:.3g} GiB planned ({where})"))
-    if budget is None or peak is None or peak <= budget:
-      break
-    if chunk == 1:
-      raise ValueError(f"one run needs {peak / 2**30:.3g} GiB by XLA's estimate, more than {headroom:g} × "
-                       f"{available / 2**30:.3g} GiB of {where or 'memory'}: lower the capacity, T, I or J")
-    chunk = max(1, min(chunk - 1, int(chunk * budget / peak)))
-  calls = -(-total // chunk)
+  compiled, plan, compile_s = _compile_to_fit(train, sweep, available, where or "", headroom, report)
+  total, chunk = plan.runs, plan.chunk
   keep = total if keep_runs is None else max(0, min(int(keep_runs), total))
   kept, parts, run_s = [], [], 0.0
-  for call in range(calls):
-    first = call * chunk
+  for first in range(0, total, chunk):
     start = time.perf_counter()
     states, metrics = jax.block_until_ready(compiled(_rows(sweep.keys, first, chunk, total),
                                                      _rows(sweep.hparams, first, chunk, total)))
@@ -316,9 +296,35 @@ def planned_sweep(train, sweep: Sweep, *, available: int | None = None, where: s
     del states
   metrics = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
   states = jax.tree.map(lambda *xs: np.concatenate(xs), *kept) if kept else None
-  plan = SweepPlan(runs=total, chunk=chunk, calls=calls, bytes_per_call=peak, available=available,
-                   where=where or "", compiles=compiles)
   return states, metrics, dict(compile_s=compile_s, run_s=run_s, plan=plan)
+
+
+def _compile_to_fit(train, sweep: Sweep, available: int | None, where: str, headroom: float, report):
+  """(compiled program, `SweepPlan`, compile seconds): `planned_sweep`'s search for the
+  largest chunk whose program XLA estimates within ``headroom × available``."""
+  from dpp_jax.resources import compiled_memory_bytes
+
+  fn, total, chunk, compiles, compile_s = jax.jit(jax.vmap(train)), sweep.size, sweep.size, 0, 0.0
+  budget = None if available is None else headroom * available
+  while True:
+    start = time.perf_counter()
+    compiled = fn.lower(_rows(sweep.keys, 0, chunk, total), _rows(sweep.hparams, 0, chunk, total)).compile()
+    compile_s += time.perf_counter() - start
+    compiles += 1
+    peak = compiled_memory_bytes(compiled).get("peak_estimate")
+    if report is not None:
+      report(f"compiled for {chunk} runs in {time.perf_counter() - start:.1f}s: XLA's estimate "
+             f"{'unknown' if peak is None else f'{peak / 2**30:.3g} GiB'}"
+             + ("" if budget is None else f" of {budget / 2**30:.3g} GiB planned ({where})"))
+    if budget is None or peak is None or peak <= budget:
+      break
+    if chunk == 1:
+      raise ValueError(f"one run needs {peak / 2**30:.3g} GiB by XLA's estimate, more than {headroom:g} × "
+                       f"{available / 2**30:.3g} GiB of {where or 'memory'}: lower the capacity, T, I or J")
+    chunk = max(1, min(chunk - 1, int(chunk * budget / peak)))
+  plan = SweepPlan(runs=total, chunk=chunk, calls=-(-total // chunk), bytes_per_call=peak, available=available,
+                   where=where, compiles=compiles)
+  return compiled, plan, compile_s
 
 
 def select_run(tree, index: int):
