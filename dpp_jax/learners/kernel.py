@@ -237,6 +237,8 @@ class _Sums(NamedTuple):
   y_max: jax.Array  # [] max y
   count: jax.Array  # [] N (valid rows)
   filled: jax.Array  # [] filled rows, quarantined ones included (`buffer.valid_mean`)
+  new_cols: jax.Array  # [W, C] Σ_old φ[new] φᵀ: the Gram's first window of new columns (gram="incremental")
+  new_col_sum: jax.Array  # [W] Σ_old φ[new]
 
 
 def make_config(config: KernelConfig | None, overrides: dict) -> KernelConfig:
@@ -415,19 +417,34 @@ def _empty_sums(ks: KernelSpec) -> _Sums:
   def zeros(shape, needed):
     return jnp.zeros(shape if needed else (1,) * len(shape), _dtype())
 
-  c, scalar = ks.capacity, jnp.zeros((), _dtype())
+  c, scalar, w = ks.capacity, jnp.zeros((), _dtype()), gram_window(ks)
   return _Sums(gram=zeros((c, c), not ks.incremental), cross=zeros((c, c), ks.lstd),
                phi_y=zeros((c,), not ks.lstd), phi_r=zeros((c,), ks.lstd), phi_sum=zeros((c,), not ks.incremental),
                y_sum=scalar, y_sq=scalar, y_min=jnp.full((), jnp.inf, _dtype()),
-               y_max=jnp.full((), -jnp.inf, _dtype()), count=scalar, filled=scalar)
+               y_max=jnp.full((), -jnp.inf, _dtype()), count=scalar, filled=scalar,
+               new_cols=zeros((w, c), ks.incremental), new_col_sum=zeros((w,), ks.incremental))
+
+
+def gram_window(ks: KernelSpec) -> int:
+  """W: the static width of a window of new Gram columns (`KernelConfig.gram_window`)."""
+  return min(ks.config.gram_window, ks.capacity)
+
+
+def window_slots(ks: KernelSpec, start, end):
+  """([W] slot indices start, start + 1, … clamped to the capacity, [W] 1.0 where < end)."""
+  idx = start + jnp.arange(gram_window(ks), dtype=jnp.int32)
+  return jnp.minimum(idx, ks.capacity - 1), (idx < end).astype(_dtype())
 
 
 def accumulate_chunk(ks: KernelSpec, grown: KernelState, k_a, rows: Transitions, valid, rho_s, hp: HParams,
-                     sums: _Sums, filled=None) -> _Sums:
+                     sums: _Sums, filled=None, window=None) -> _Sums:
   """The sums of steps 2–3 over one chunk of reused samples (`valid` [B] 0/1 weights;
   `filled` [B] those of the filled rows, quarantined ones included, default `valid`):
   the targets y of the previous iterate, Φᵀy (regression) or Φᵀr and ΦᵀΦ'_π (LSTD-Q),
-  ΦᵀΦ and Φᵀ1 when the Gram is recomputed, and the statistics of y."""
+  ΦᵀΦ and Φᵀ1 when the Gram is recomputed, and the statistics of y. `window` (with the
+  incremental Gram): (idx [W], in_range [W], old [B] 0/1 weights of the earlier
+  iterations' valid rows) adds those rows' first window of new Gram columns from the same
+  φ, so `incremental_gram` need not compute the old rows' features again."""
   dictionary = grown.dictionary
   ks_tm1 = state_kernel(ks, dictionary, rows.obs, rho_s)
   ks_t = state_kernel(ks, dictionary, rows.next_obs, rho_s)
@@ -447,6 +464,12 @@ def accumulate_chunk(ks: KernelSpec, grown: KernelState, k_a, rows: Transitions,
   if not ks.incremental:
     sums = sums._replace(gram=sums.gram + jnp.matmul(phi_w.T, phi, precision=HIGHEST),
                          phi_sum=sums.phi_sum + jnp.sum(phi_w, axis=0))
+  elif window is not None:
+    idx, in_range, old = window
+    phi_old = phi * old[:, None]
+    sub = phi_old[:, idx] * in_range[None, :]  # [B, W]
+    sums = sums._replace(new_cols=sums.new_cols + _window_block(sub, phi_old),
+                         new_col_sum=sums.new_col_sum + jnp.sum(sub, axis=0))
   y_valid = jnp.where(valid > 0, y, 0.0)  # statistics over valid targets only
   return sums._replace(y_sum=sums.y_sum + jnp.sum(y_valid), y_sq=sums.y_sq + jnp.sum(y_valid**2),
                        y_min=jnp.minimum(sums.y_min, jnp.min(jnp.where(valid > 0, y, jnp.inf))),
@@ -455,17 +478,25 @@ def accumulate_chunk(ks: KernelSpec, grown: KernelState, k_a, rows: Transitions,
                        filled=sums.filled + jnp.sum(valid if filled is None else filled))
 
 
-def accumulate(ks: KernelSpec, grown: KernelState, k_a, buffer: Buffer, chunk: int, hp: HParams) -> _Sums:
+def accumulate(ks: KernelSpec, grown: KernelState, k_a, buffer: Buffer, chunk: int, hp: HParams,
+               old_size=None) -> _Sums:
   """`accumulate_chunk` over the buffer in chunks of one iteration's size (only the
   filled chunks run: a dynamic trip count); rows weigh `buffer_valid_mask` (filled and
-  not quarantined)."""
+  not quarantined). `old_size` (the dictionary's size before `grow`; incremental Gram
+  only) also sums the first window of new Gram columns over the rows before the newest
+  chunk (`_Sums.new_cols`)."""
   rho_s, _ = bandwidths(ks, hp)
   mask = buffer_valid_mask(buffer).astype(_dtype())
+  fused = ks.incremental and old_size is not None
+  if fused:
+    idx, in_range = window_slots(ks, old_size, grown.dictionary.size)
 
   def body(i, sums):
     valid = jax.lax.dynamic_slice_in_dim(mask, i * chunk, chunk, 0)
-    filled = ((i * chunk + jnp.arange(chunk, dtype=jnp.int32)) < buffer.size).astype(_dtype())
-    return accumulate_chunk(ks, grown, k_a, buffer_rows(buffer, i, chunk), valid, rho_s, hp, sums, filled)
+    index = i * chunk + jnp.arange(chunk, dtype=jnp.int32)
+    filled = (index < buffer.size).astype(_dtype())
+    window = (idx, in_range, valid * (index < buffer.size - chunk).astype(_dtype())) if fused else None
+    return accumulate_chunk(ks, grown, k_a, buffer_rows(buffer, i, chunk), valid, rho_s, hp, sums, filled, window)
 
   return jax.lax.fori_loop(0, (buffer.size + chunk - 1) // chunk, body, _empty_sums(ks))
 
@@ -475,21 +506,29 @@ def features(ks: KernelSpec, dictionary: KernelDictionary, k_a, obs, action, rho
   return state_kernel(ks, dictionary, obs, rho_s) * k_a[:, action].T
 
 
+def _window_block(sub, phi):
+  """[W, C] subᵀΦ: one chunk's window of new Gram columns (written subᵀΦ, not Φᵀsub: the
+  transposed-operand product is 2–3× slower on XLA's CPU backend, docs/benchmarks.md)."""
+  return jnp.matmul(sub.T, phi, precision=HIGHEST)
+
+
 def new_columns(ks: KernelSpec, dictionary: KernelDictionary, k_a, buffer: Buffer, old_rows, old_size, new_size,
-                width: int, chunk: int, rho_s):
+                width: int, chunk: int, rho_s, start=None):
   """Σ over the earlier iterations' samples of φ_n φ_n[new]ᵀ and φ_n[new]: the Gram's new
   columns, in windows of `width` new slots (outer loop) × chunks of rows (inner loop);
-  quarantined rows (`buffer_valid_mask`) weigh 0.
+  quarantined rows (`buffer_valid_mask`) weigh 0. `start` (default `old_size`): the first
+  new slot to gather (the slots before it came from `accumulate`'s fused window).
 
   Returns:
     ([C, C] with the new columns filled, [C] Σ φ_n on the new slots).
   """
   c = ks.capacity
   mask = buffer_valid_mask(buffer)
+  start = old_size if start is None else start
 
   def window(w, acc):
     cols, sums = acc
-    idx = old_size + w * width + jnp.arange(width, dtype=jnp.int32)
+    idx = start + w * width + jnp.arange(width, dtype=jnp.int32)
     in_range = (idx < new_size).astype(_dtype())
     idx = jnp.minimum(idx, c - 1)
 
@@ -501,32 +540,39 @@ def new_columns(ks: KernelSpec, dictionary: KernelDictionary, k_a, buffer: Buffe
       old = old.astype(_dtype())
       phi = features(ks, dictionary, k_a, rows.obs, rows.action, rho_s) * old[:, None]
       sub = phi[:, idx] * in_range[None, :]  # [B, W]
-      return block + jnp.matmul(phi.T, sub, precision=HIGHEST), block_sum + jnp.sum(sub, axis=0)
+      return block + _window_block(sub, phi), block_sum + jnp.sum(sub, axis=0)
 
-    zero = (jnp.zeros((c, width), _dtype()), jnp.zeros((width,), _dtype()))
+    zero = (jnp.zeros((width, c), _dtype()), jnp.zeros((width,), _dtype()))
     block, block_sum = jax.lax.fori_loop(0, (old_rows + chunk - 1) // chunk, rows_block, zero)
-    return cols.at[:, idx].add(block), sums.at[idx].add(block_sum)
+    return cols.at[:, idx].add(block.T), sums.at[idx].add(block_sum)
 
   zero = (jnp.zeros((c, c), _dtype()), jnp.zeros((c,), _dtype()))
-  return jax.lax.fori_loop(0, (new_size - old_size + width - 1) // width, window, zero)
+  return jax.lax.fori_loop(0, jnp.maximum(new_size - start + width - 1, 0) // width, window, zero)
 
 
 def incremental_gram(ks: KernelSpec, state: KernelState, grown: KernelState, k_a, buffer: Buffer,
-                     batch: Transitions, hp: HParams, valid=None):
+                     batch: Transitions, hp: HParams, valid=None, sums: _Sums | None = None):
   """ΦᵀΦ and Φᵀ1 over all reused samples from the previous iteration's, exactly.
 
   A kernel value between two fixed points never changes: old samples × old slots are
   kept, the new columns (old samples × new slots, `new_columns`) are mirrored into the new
   rows, and the new samples are added against every slot. O(B·C² + N·C·n_new). The new
   samples where `valid` [B] is False (quarantined; their values must be finite, e.g. the
-  zeros the buffer stores, `buffer.newest_rows`) add nothing.
+  zeros the buffer stores, `buffer.newest_rows`) add nothing. `sums`: `accumulate`'s,
+  with the first window of new columns (`old_size` given); then only the entries beyond
+  it (more than W new in one iteration) read the old rows again.
   """
   rho_s, _ = bandwidths(ks, hp)
   dictionary = grown.dictionary
   chunk = batch.action.shape[0]
   old_size, new_size = state.dictionary.size, dictionary.size
-  cols, col_sums = new_columns(ks, dictionary, k_a, buffer, buffer.size - chunk, old_size, new_size,
-                               min(ks.config.gram_window, ks.capacity), chunk, rho_s)
+  width = gram_window(ks)
+  start = old_size if sums is None else old_size + width
+  cols, col_sums = new_columns(ks, dictionary, k_a, buffer, buffer.size - chunk, old_size, new_size, width, chunk,
+                               rho_s, start=start)
+  if sums is not None:
+    idx, _ = window_slots(ks, old_size, new_size)  # out-of-range slots hold zeros (`accumulate_chunk`)
+    cols, col_sums = cols.at[:, idx].add(sums.new_cols.T), col_sums.at[idx].add(sums.new_col_sum)
   slots = jnp.arange(ks.capacity, dtype=jnp.int32)
   is_new = (slots >= old_size) & (slots < new_size)
   gram = state.gram + cols
@@ -608,9 +654,9 @@ def fit(ks: KernelSpec, state: KernelState, buffer: Buffer, batch: Transitions, 
   batch, valid = newest_rows(buffer, batch.action.shape[0])
   grown, k_a, num_added = grow(ks, state, batch, hparams, valid)
   dictionary = grown.dictionary
-  sums = accumulate(ks, grown, k_a, buffer, batch.action.shape[0], hparams)
+  sums = accumulate(ks, grown, k_a, buffer, batch.action.shape[0], hparams, old_size=state.dictionary.size)
   if ks.incremental:
-    gram, phi_sum = incremental_gram(ks, state, grown, k_a, buffer, batch, hparams, valid)
+    gram, phi_sum = incremental_gram(ks, state, grown, k_a, buffer, batch, hparams, valid, sums)
   else:
     gram, phi_sum = sums.gram, sums.phi_sum
   offset = prior(ks, sums)
