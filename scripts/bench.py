@@ -37,7 +37,7 @@ import dataclasses  # noqa: E402
 
 
 def bench_train(dof: int, batch: int, iterations: int | None, kinematics: str, capacity: int | None,
-                buckets: int | None = None):
+                buckets: int | None = None, column_block: int | None = None):
   preset = thesis_preset(dof)
   cfg = preset.train if iterations is None else dataclasses.replace(preset.train, iterations=iterations)
   env = envs_mjx.make_env("reacher", dof=dof, kinematics=kinematics)
@@ -46,6 +46,8 @@ def bench_train(dof: int, batch: int, iterations: int | None, kinematics: str, c
     learner_kw["capacity"] = capacity
   if buckets is not None:
     learner_kw["buckets"] = buckets
+  if column_block is not None:
+    learner_kw["column_block"] = column_block
   learner = kdpp(env.spec, **learner_kw)
   sweep = make_sweep(preset.hparams, seeds=range(batch))
   _, metrics, seconds = timed_sweep(make_train(env, learner, cfg), sweep)
@@ -54,7 +56,8 @@ def bench_train(dof: int, batch: int, iterations: int | None, kinematics: str, c
   size = np.asarray(metrics["dictionary_size"])[:, -1]
   return dict(
     dof=dof, batch=batch, iterations=cfg.iterations, rollouts=cfg.rollouts, steps=cfg.steps,
-    capacity=learner.config.capacity, buckets=learner.config.buckets, kinematics=kinematics, compile_s=compile_s, run_s=run_s,
+    capacity=learner.config.capacity, buckets=learner.config.buckets,
+    column_block=learner.config.column_block, kinematics=kinematics, compile_s=compile_s, run_s=run_s,
     s_per_iteration=run_s / cfg.iterations, samples_per_s=samples / run_s,
     dict_size_mean=float(size.mean()), dict_full=int(np.asarray(metrics["dictionary_full"]).any(axis=1).sum()),
     success_ever=float(np.asarray(metrics["success"]).any(axis=1).mean()),
@@ -126,6 +129,8 @@ def main(argv=None):
   p.add_argument("--capacity", default="", help="dictionary capacities C, e.g. 256,1024,4096 (default: the preset's)")
   p.add_argument("--buckets", default="", help="KernelConfig.buckets values, e.g. 0,256 (0: every fit at the "
                  "full capacity; default: the library's)")
+  p.add_argument("--column-block", default="", help="KernelConfig.column_block values, e.g. 0,128 (0: the kernel "
+                 "rows at all C slots at once; default: the library's)")
   p.add_argument("--kinematics", default="mjx")
   p.add_argument("--pref-states", type=int, default=10000)
   p.add_argument("--pref-capacity", default="1024,4096")
@@ -135,14 +140,14 @@ def main(argv=None):
   device = device_name()
   print(f"device: {device}; jax {jax.__version__}")
   rows = []
-  header = f"{'dof':>4} {'B':>4} {'T':>3} {'C':>5} {'bkt':>4} {'compile s':>10} {'run s':>9} {'s/iter':>8} {'samples/s':>11} {'dict':>7} {'full':>4} {'succ':>5}"
+  header = f"{'dof':>4} {'B':>4} {'T':>3} {'C':>5} {'bkt':>4} {'blk':>4} {'compile s':>10} {'run s':>9} {'s/iter':>8} {'samples/s':>11} {'dict':>7} {'full':>4} {'succ':>5}"
   print(header, flush=True)
   for dof in [int(d) for d in args.dofs.split(",") if d]:  # --dofs '' skips the training rows
-    for batch, capacity, buckets in itertools.product(map(int, args.batch.split(",")), _ints(args.capacity),
-                                                      _ints(args.buckets)):
-      r = bench_train(dof, batch, args.iterations, args.kinematics, capacity, buckets)
+    for batch, capacity, buckets, block in itertools.product(map(int, args.batch.split(",")), _ints(args.capacity),
+                                                             _ints(args.buckets), _ints(args.column_block)):
+      r = bench_train(dof, batch, args.iterations, args.kinematics, capacity, buckets, block)
       rows.append(r)
-      print(f"{dof:>4} {batch:>4} {r['iterations']:>3} {r['capacity']:>5} {r['buckets']:>4} {r['compile_s']:>10.2f} {r['run_s']:>9.2f} "
+      print(f"{dof:>4} {batch:>4} {r['iterations']:>3} {r['capacity']:>5} {r['buckets']:>4} {r['column_block']:>4} {r['compile_s']:>10.2f} {r['run_s']:>9.2f} "
             f"{r['s_per_iteration']:>8.3f} {r['samples_per_s']:>11.0f} {r['dict_size_mean']:>7.1f} {r['dict_full']:>4} {r['success_ever']:>5.2f}", flush=True)
   prefs = []
   print(f"\nPsi(s, all actions), {args.pref_states} states: factorised vs naive")

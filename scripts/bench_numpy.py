@@ -226,7 +226,7 @@ def psi_difference(learner, new_state, hparams, ref, ref_inputs, obs_sample):
 
 
 def bench_dof(dof: int, iterations: int, repeats: int, psi_states: int, kinematics: str,
-              numpy_threads: int, seed: int = 0, light: bool = False):
+              numpy_threads: int, seed: int = 0, light: bool = False, buckets: int | None = None):
   import envs_mjx
   from threadpoolctl import threadpool_limits
 
@@ -238,7 +238,7 @@ def bench_dof(dof: int, iterations: int, repeats: int, psi_states: int, kinemati
   preset = thesis_preset(dof)
   cfg = dataclasses.replace(preset.train, iterations=iterations)
   env = envs_mjx.make_env("reacher", dof=dof, kinematics=kinematics)
-  learner = kdpp(env.spec, **preset.learner)
+  learner = kdpp(env.spec, **(preset.learner if buckets is None else dict(preset.learner, buckets=buckets)))
   hp = preset.hparams.as_arrays()
   loop = make_loop(env, learner, cfg)
 
@@ -396,6 +396,8 @@ def main(argv=None):
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--light", action="store_true", help="skip the full-capacity timing and the float64 library fit "
                  "(for large n)")
+  p.add_argument("--buckets", type=int, help="KernelConfig.buckets for the run (default: the preset's; 256 "
+                 "puts a 5-DOF run's few hundred entries in a 256- or 1024-slot bucket instead of C = 1024)")
   p.add_argument("--json", help="write the rows here")
   args = p.parse_args(argv)
   from dpp_jax.results import device_name
@@ -409,7 +411,7 @@ def main(argv=None):
   lines = [header, "|" + "---|" * (header.count("|") - 1)]
   for dof in [int(d) for d in args.dofs.split(",") if d]:
     r = bench_dof(dof, args.iterations, args.repeats, args.psi_states, args.kinematics,
-                  args.numpy_threads, args.seed, args.light)
+                  args.numpy_threads, args.seed, args.light, args.buckets)
     rows.append(r)
     lines.append(f"| {dof} | {r['reused_samples']} | {r['dictionary_lib']} / {r['dictionary_numpy']} | "
                  f"{r['library_fit_s']:.4f} | {r['numpy_fit_s']:.3f} | {r['ratio']:.1f} | {r['max_rel_diff']:.2e} | "

@@ -16,6 +16,7 @@
 #     RHO_DOFS=20 RHO_S=1.5 RHO_TOL=0.05, RHO_DOFS=40 RHO_S=2 RHO_TOL=0.05 likewise; 40 DOF x 100 may need 2 calls)
 #   DEEP_DOFS=20,40 DEEP_SEEDS=10-29 bash scripts/gpu_run.sh deep deep_bench   # issue 18: relative angles from 20 DOF; speed at 40
 #   bash scripts/gpu_run.sh cap_thesis   # issue 15: the cap under the thesis reading, 10 fresh seeds per variant
+#   bash scripts/gpu_run.sh column_block   # issue 19: does the in-program column blocking pay on the GPU too?
 #   bash scripts/gpu_run.sh fig5_2   # issue 19: the whole Fig. 5.2 grid (5 n x 3 algorithms x 100 runs) in one call;
 #     GRID_DOFS / GRID_ALGOS take a part of it if the whole does not finish in 590 s
 #   READING_DOFS=20 READING_SEEDS=25 bash scripts/gpu_run.sh reading_kdpp   # issue 15; 200 runs at 20 DOF need
@@ -59,6 +60,9 @@ S=_s${SEED_OFFSET:-0}
 
 for s in "$@"; do
   case $s in
+    # issue 19: the kernel rows in blocks of 128 filled slots (KernelConfig.column_block) against one block, on the card.
+    column_block) stage column_block 300 python3 scripts/bench.py --dofs 5,40 --batch 100 --iterations 10 \
+                    --kinematics analytic --column-block 0,128 --pref-capacity "" --json /tmp/res/bench_column_block.json ;;
     bench40) stage bench40 100 python3 scripts/bench.py --dofs 40 --batch 1 --kinematics analytic \
                --pref-states 50000 --pref-capacity 1024,4096 --json /tmp/res/bench_gpu_40.json ;;
     # issue 19, item 4: Fig. 5.2 complete; each cell's 100 runs split into calls that fit the card

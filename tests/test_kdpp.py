@@ -22,13 +22,15 @@ def _np_softmax_mean(psi, eta):
   return (p * psi).sum(axis=1)
 
 
-@pytest.mark.parametrize("prior", ["zero", "mean", "min"])
-@pytest.mark.parametrize("ridge", ["feature", "sor"])
-def test_one_fit_equals_numpy_reference(x64, prior, ridge):
-  """Two fits on random transitions; the second (non-zero Ψ_k) is checked in float64."""
+@pytest.mark.parametrize("prior,ridge,column_block", [("zero", "feature", 0), ("mean", "feature", 0), ("min", "feature", 0),
+                                                     ("zero", "sor", 0), ("mean", "sor", 0), ("min", "sor", 0),
+                                                     ("mean", "feature", 8), ("min", "sor", 5)])
+def test_one_fit_equals_numpy_reference(x64, prior, ridge, column_block):
+  """Two fits on random transitions; the second (non-zero Ψ_k) is checked in float64,
+  with the kernel rows in one block and in blocks of 8 and 5 of the 40 slots."""
   env = LineWorld()
   spec = env.spec
-  learner = kdpp(spec, capacity=40, prior=prior, ridge=ridge)
+  learner = kdpp(spec, capacity=40, prior=prior, ridge=ridge, column_block=column_block)
   hp = HParams(eta=0.7, gamma=0.9, sigma=0.2, tol=0.1, state_bandwidth=0.8, action_bandwidth=1.3).as_arrays()
   rng = np.random.default_rng(0)
   buffer = buffer_init(60, 1)
@@ -73,15 +75,15 @@ def test_one_fit_equals_numpy_reference(x64, prior, ridge):
   np.testing.assert_allclose(float(state.offset), offset, rtol=1e-10)
 
 
-@pytest.mark.parametrize("window", [1, 3, 64])
-def test_incremental_gram_equals_full_recomputation(x64, window):
+@pytest.mark.parametrize("window,column_block", [(1, 0), (3, 0), (64, 0), (3, 8), (64, 16)])
+def test_incremental_gram_equals_full_recomputation(x64, window, column_block):
   env = LineWorld()
   cfg = TrainConfig(iterations=6, rollouts=3, steps=20)
   hp = HParams(eta=1.0, eta_explore=1.0, gamma=0.9, sigma=0.1, tol=0.05).as_arrays()
   key = jax.random.PRNGKey(1)
   out = {}
   for gram in ("incremental", "full"):
-    learner = kdpp(env.spec, capacity=48, gram=gram, gram_window=window)
+    learner = kdpp(env.spec, capacity=48, gram=gram, gram_window=window, column_block=column_block)
     out[gram] = jax.jit(make_train(env, learner, cfg))(key, hp)
   (s_inc, m_inc), (s_full, m_full) = out["incremental"], out["full"]
   np.testing.assert_array_equal(m_inc["dictionary_size"], m_full["dictionary_size"])
@@ -91,13 +93,56 @@ def test_incremental_gram_equals_full_recomputation(x64, window):
   np.testing.assert_allclose(m_inc["test_reward"], m_full["test_reward"], rtol=1e-9)
 
 
-@pytest.mark.parametrize("field,value", [("ridge_centre", "prev"), ("regularizer", "sigma"), ("prior", "max"),
+@pytest.mark.parametrize("capacity,setting,width", [(1024, 128, 128), (5000, 128, 125), (48, 128, 48), (4099, 128, 4099),
+                                                    (1024, 0, 1024), (40, 8, 8), (40, 7, 5), (96, 64, 48)])
+def test_column_block_is_a_divisor_of_the_capacity_or_the_capacity(capacity, setting, width):
+  from dpp_jax.learners.kernel import column_block, kernel_spec
+
+  ks = kernel_spec(LineWorld().spec, kdpp(LineWorld().spec, capacity=capacity, column_block=setting).config, "dpp",
+                   "one_shot")
+  assert column_block(ks) == width
+
+
+def test_blocked_fit_skips_the_empty_blocks_and_matches_one_block():
+  """A dictionary of a few dozen entries in 64 slots: blocks of 8 compute only the blocks
+  that hold entries (the trip count follows the size), and the fit equals the one-block fit
+  in float32 to rounding."""
+  from dpp_jax.learners import kernel as K
+
+  def ks_of(env, block):
+    return K.kernel_spec(env.spec, kdpp(env.spec, capacity=64, column_block=block).config, "dpp", "one_shot")
+
+  env = LineWorld()
+  hp = HParams(eta=0.7, gamma=0.9, sigma=0.2, tol=0.1, state_bandwidth=0.8, action_bandwidth=1.3).as_arrays()
+  rng = np.random.default_rng(3)
+  obs = rng.uniform(-1, 1, size=(30, 1))
+  batch = Transitions(jnp.asarray(obs, jnp.float32), jnp.asarray(rng.integers(0, 3, 30), jnp.int32),
+                      jnp.asarray(rng.normal(size=30), jnp.float32),
+                      jnp.asarray(obs + rng.normal(scale=0.1, size=(30, 1)), jnp.float32))
+  out = {}
+  for block in (0, 8):
+    learner = kdpp(env.spec, capacity=64, column_block=block)
+    buffer = buffer_add(buffer_init(60, 1), batch)
+    state, _ = learner.fit(learner.init(jax.random.PRNGKey(0), hp), buffer, batch, hp)
+    state, metrics = learner.fit(state, buffer_add(buffer, batch), batch, hp)
+    out[block] = (state, metrics)
+  size = int(out[8][0].dictionary.size)
+  assert 0 < size <= 40 and int(K.filled_blocks(ks_of(env, 8), size)) == -(-size // 8)  # blocks left out
+  np.testing.assert_allclose(out[8][0].alpha, out[0][0].alpha, rtol=1e-4, atol=1e-4)
+  np.testing.assert_allclose(out[8][0].gram, out[0][0].gram, rtol=1e-5, atol=1e-5)
+  obs32, rho = jnp.asarray(obs, jnp.float32), jnp.full((1,), 0.8)
+  rows = np.asarray(K.filled_state_kernel(ks_of(env, 8), out[8][0].dictionary, obs32, rho))
+  np.testing.assert_allclose(rows, K.state_kernel(ks_of(env, 0), out[8][0].dictionary, obs32, rho), rtol=1e-6)
+  assert np.all(rows[:, size:] == 0) and np.any(rows[:, size - 1] > 0)
+
+
+@pytest.mark.parametrize("field,value", [("column_block", -1), ("column_block", 1.5), ("ridge_centre", "prev"), ("regularizer", "sigma"), ("prior", "max"),
                                          ("ridge", "full"), ("gram", "none"), ("min_pivot_ratio", -0.1),
                                          ("min_pivot_ratio", 1.0), ("min_pivot_ratio", "1e-6")])
 def test_unknown_kernel_options_are_refused_naming_the_field(field, value):
   from dpp_jax.learners.kernel import KernelConfig
 
-  with pytest.raises(ValueError, match=f"{field} must be"):
+  with pytest.raises(ValueError, match=f"{field}( must be|=.* out of range)"):
     KernelConfig(**{field: value})
 
 

@@ -98,12 +98,14 @@ def _np_penalty(state, hp, ridge, n):
   return reg * _np_kernel(pts, pts, np.array([float(hp.state_bandwidth), float(hp.action_bandwidth)]))
 
 
-@pytest.mark.parametrize("prior,ridge", [("zero", "feature"), ("mean", "feature"), ("min", "feature"), ("mean", "sor")])
-def test_klspi_fit_equals_numpy_lstdq(x64, prior, ridge):
-  """α = (Φᵀ(Φ − γΦ'_π) + σ²N·P)⁻¹ Φᵀ(r − (1 − γ)b), π the greedy policy of Q_k."""
+@pytest.mark.parametrize("prior,ridge,column_block", [("zero", "feature", 0), ("mean", "feature", 0), ("min", "feature", 0),
+                                                     ("mean", "sor", 0), ("mean", "feature", 8), ("zero", "sor", 5)])
+def test_klspi_fit_equals_numpy_lstdq(x64, prior, ridge, column_block):
+  """α = (Φᵀ(Φ − γΦ'_π) + σ²N·P)⁻¹ Φᵀ(r − (1 − γ)b), π the greedy policy of Q_k; the
+  cross term ΦᵀΦ'_π in one block and in blocks of 8 and 5 slots."""
   spec = LineWorld().spec
   hp = HP.as_arrays()
-  learner = klspi(spec, capacity=40, prior=prior, ridge=ridge)
+  learner = klspi(spec, capacity=40, prior=prior, ridge=ridge, column_block=column_block)
   prev, state, _, batches = _two_fits(learner, hp)
   ref = _Reference(spec, prev, state, batches, hp)
   gamma, n = 0.9, len(ref.act)

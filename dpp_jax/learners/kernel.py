@@ -132,6 +132,16 @@ class KernelConfig:
       ΦᵀΦ'_π depends on the greedy policy at s', which changes every iteration, so it is
       recomputed every iteration (O(N·C²)) whatever `gram` says.
     gram_window: new dictionary columns are gathered in windows of this static width.
+    column_block: the kernel rows and the sample sums over them (Ψ at the reused
+      samples, the Gram's new rows and columns, LSTD-Q's cross term) are computed in
+      blocks of this many dictionary slots, and only over the blocks that hold entries
+      (a dynamic trip count; under `jax.vmap`, the batch's largest), so their cost
+      follows the dictionary's size in steps of a block rather than its capacity — the
+      in-program half of what `buckets` does across programs, at no compile cost. The
+      width used is the largest divisor of C not above it (`column_block`); 0, or a C
+      without a divisor of at least a quarter of it, computes all C slots at once (the
+      unused ones are zero either way). Not in the thesis: a cost choice, exact up to
+      float rounding (tests/test_kdpp.py).
     regularizer: the scale λ of the ridge term. ``"sigma2_n"``: λ = σ²·N, Alg. 4 line 13
       and the 1/N-normalised loss of eq. 3.22. ``"sigma2"``: λ = σ², as eqs. 3.23 and
       5.1–5.3 print it ([K + σ²I]⁻¹). The thesis writes both; with σ = 0.1 and N = 25 000
@@ -175,6 +185,7 @@ class KernelConfig:
   ridge: Literal["feature", "sor"] = "feature"
   gram: Literal["incremental", "full"] = "incremental"
   gram_window: int = 64
+  column_block: int = 128
   prior: Literal["zero", "mean", "min"] = "mean"
   regularizer: Literal["sigma2_n", "sigma2"] = "sigma2_n"
   ridge_centre: Literal["zero", "previous"] = "zero"
@@ -194,6 +205,7 @@ class KernelConfig:
     if self.gram not in ("incremental", "full"):
       raise ValueError(f"gram must be 'incremental' or 'full', got {self.gram!r}")
     check_positive_int("gram_window", self.gram_window)
+    check_positive_int("column_block", self.column_block, minimum=0)
     if self.ridge not in ("feature", "sor"):
       raise ValueError(f"ridge must be 'feature' or 'sor', got {self.ridge!r}")
     if self.regularizer not in ("sigma2_n", "sigma2"):
@@ -346,6 +358,95 @@ def all_values(state: KernelState, k_s):
   return kernels.preferences_from_rows(k_s, state.action_weights, state.offset)
 
 
+def column_block(ks: KernelSpec) -> int:
+  """The static width of a block of dictionary slots (`KernelConfig.column_block`): the
+  largest divisor of C not above it, or C (one block) if that divisor is under a quarter of
+  the setting or the setting is 0."""
+  c, width = ks.capacity, ks.config.column_block
+  if width == 0 or width >= c:
+    return c
+  divisor = max(d for d in range(1, width + 1) if c % d == 0)
+  return divisor if 4 * divisor >= width else c
+
+
+def filled_blocks(ks: KernelSpec, size):
+  """The number of column blocks that hold the first `size` slots (a dynamic trip count)."""
+  width = column_block(ks)
+  return (size + width - 1) // width
+
+
+def filled_state_kernel(ks: KernelSpec, dictionary: KernelDictionary, obs, rho_s):
+  """[N, C] `state_kernel`, computed block by block over the filled slots only (the rest
+  is 0, as the mask makes it)."""
+  width = column_block(ks)
+  if width == ks.capacity:
+    return state_kernel(ks, dictionary, obs, rho_s)
+  center = dictionary_center(dictionary)[: ks.obs_size]
+  x = scaled_states(ks, obs)
+
+  def block(j, rows):
+    start = j * width
+    points = jax.lax.dynamic_slice_in_dim(dictionary.points, start, width, 0)[:, : ks.obs_size]
+    mask = jax.lax.dynamic_slice_in_dim(dictionary.mask, start, width, 0)
+    k = kernels.state_kernel_rows(x, points, rho_s, mask=mask, center=center)
+    return jax.lax.dynamic_update_slice_in_dim(rows, k, start, 1)
+
+  zero = jnp.zeros((obs.shape[0], ks.capacity), _dtype())
+  return jax.lax.fori_loop(0, filled_blocks(ks, dictionary.size), block, zero)
+
+
+def filled_values(ks: KernelSpec, state: KernelState, k_s):
+  """[N, A] `all_values` from [N, C] k_s, summing over the filled column blocks only."""
+  width = column_block(ks)
+  if width == ks.capacity:
+    return all_values(state, k_s)
+
+  def block(j, f):
+    rows = jax.lax.dynamic_slice_in_dim(k_s, j * width, width, 1)
+    weights = jax.lax.dynamic_slice_in_dim(state.action_weights, j * width, width, 0)
+    return f + jnp.matmul(rows, weights, precision=HIGHEST)
+
+  zero = jnp.zeros((k_s.shape[0], ks.num_actions), _dtype())
+  return jax.lax.fori_loop(0, filled_blocks(ks, state.dictionary.size), block, zero) + state.offset
+
+
+def filled_left_product(ks: KernelSpec, lhs, phi, size):
+  """[M, C] lhs [M, N] @ phi [N, C] over the column blocks holding the first `size` slots
+  (phi is 0 beyond them, and so is the product). A window of new Gram columns is written
+  subᵀΦ this way, not Φᵀsub: the transposed-operand product is 2–3× slower on XLA's CPU
+  backend (docs/benchmarks.md)."""
+  width = column_block(ks)
+  if width == ks.capacity:
+    return jnp.matmul(lhs, phi, precision=HIGHEST)
+
+  def block(j, out):
+    cols = jax.lax.dynamic_slice_in_dim(phi, j * width, width, 1)
+    return jax.lax.dynamic_update_slice_in_dim(out, jnp.matmul(lhs, cols, precision=HIGHEST), j * width, 1)
+
+  return jax.lax.fori_loop(0, filled_blocks(ks, size), block, jnp.zeros((lhs.shape[0], ks.capacity), _dtype()))
+
+
+def filled_gram(ks: KernelSpec, a, b, size):
+  """[C, C] aᵀb of two [N, C] feature matrices that are 0 beyond the first `size` slots,
+  over the filled blocks × filled blocks only. aᵀ is formed once, so each block product
+  reads contiguous rows (a transposed operand is slow on XLA's CPU backend)."""
+  width = column_block(ks)
+  if width == ks.capacity:
+    return jnp.matmul(a.T, b, precision=HIGHEST)
+  a_t, count = a.T, filled_blocks(ks, size)
+
+  def row_block(i, out):
+    rows = jax.lax.dynamic_slice_in_dim(a_t, i * width, width, 0)  # [w, N]
+
+    def col_block(j, out):
+      cols = jax.lax.dynamic_slice_in_dim(b, j * width, width, 1)  # [N, w]
+      return jax.lax.dynamic_update_slice(out, jnp.matmul(rows, cols, precision=HIGHEST), (i * width, j * width))
+
+    return jax.lax.fori_loop(0, count, col_block, out)
+
+  return jax.lax.fori_loop(0, count, row_block, jnp.zeros((ks.capacity, ks.capacity), _dtype()))
+
+
 def all_preferences(ks: KernelSpec, state: KernelState, obs, rho_s):
   """[N, A] Ψ(s_n, a) ("dpp") or Q(s_n, a) ("greedy") for every action."""
   return all_values(state, state_kernel(ks, state.dictionary, obs, rho_s))
@@ -446,10 +547,11 @@ def accumulate_chunk(ks: KernelSpec, grown: KernelState, k_a, rows: Transitions,
   iterations' valid rows) adds those rows' first window of new Gram columns from the same
   φ, so `incremental_gram` need not compute the old rows' features again."""
   dictionary = grown.dictionary
-  ks_tm1 = state_kernel(ks, dictionary, rows.obs, rho_s)
-  ks_t = state_kernel(ks, dictionary, rows.next_obs, rho_s)
-  f_t = all_values(grown, ks_t)  # [B, A]
-  y = one_step_targets(ks, all_values(grown, ks_tm1), rows.action, rows.reward, f_t, hp)
+  size = dictionary.size
+  ks_tm1 = filled_state_kernel(ks, dictionary, rows.obs, rho_s)
+  ks_t = filled_state_kernel(ks, dictionary, rows.next_obs, rho_s)
+  f_t = filled_values(ks, grown, ks_t)  # [B, A]
+  y = one_step_targets(ks, filled_values(ks, grown, ks_tm1), rows.action, rows.reward, f_t, hp)
   phi = ks_tm1 * k_a[:, rows.action].T  # [B, C] φ(x_n) = k_s(s_n, D_s)·k_a(a_n, D_a)
   phi_w = phi * valid[:, None]
   # Sums over samples of a vector times φ are written vᵀΦ: XLA's CPU backend compiles Φᵀv of
@@ -457,18 +559,18 @@ def accumulate_chunk(ks: KernelSpec, grown: KernelState, k_a, rows: Transitions,
   if ks.lstd:
     greedy = jnp.argmax(f_t, axis=1)  # π_k(s'_n), ties to the lowest index
     phi_next = ks_t * k_a[:, greedy].T
-    sums = sums._replace(cross=sums.cross + jnp.matmul(phi_w.T, phi_next, precision=HIGHEST),
+    sums = sums._replace(cross=sums.cross + filled_gram(ks, phi_w, phi_next, size),
                          phi_r=sums.phi_r + jnp.matmul(rows.reward * valid, phi, precision=HIGHEST))
   else:
     sums = sums._replace(phi_y=sums.phi_y + jnp.matmul(y * valid, phi, precision=HIGHEST))
   if not ks.incremental:
-    sums = sums._replace(gram=sums.gram + jnp.matmul(phi_w.T, phi, precision=HIGHEST),
+    sums = sums._replace(gram=sums.gram + filled_gram(ks, phi_w, phi, size),
                          phi_sum=sums.phi_sum + jnp.sum(phi_w, axis=0))
   elif window is not None:
     idx, in_range, old = window
     phi_old = phi * old[:, None]
     sub = phi_old[:, idx] * in_range[None, :]  # [B, W]
-    sums = sums._replace(new_cols=sums.new_cols + _window_block(sub, phi_old),
+    sums = sums._replace(new_cols=sums.new_cols + filled_left_product(ks, sub.T, phi_old, size),
                          new_col_sum=sums.new_col_sum + jnp.sum(sub, axis=0))
   y_valid = jnp.where(valid > 0, y, 0.0)  # statistics over valid targets only
   return sums._replace(y_sum=sums.y_sum + jnp.sum(y_valid), y_sq=sums.y_sq + jnp.sum(y_valid**2),
@@ -503,13 +605,7 @@ def accumulate(ks: KernelSpec, grown: KernelState, k_a, buffer: Buffer, chunk: i
 
 def features(ks: KernelSpec, dictionary: KernelDictionary, k_a, obs, action, rho_s):
   """[N, C] φ(s_n, a_n) = k_s(s_n, D_s)·k_a(a_n, D_a) (0 on unused slots)."""
-  return state_kernel(ks, dictionary, obs, rho_s) * k_a[:, action].T
-
-
-def _window_block(sub, phi):
-  """[W, C] subᵀΦ: one chunk's window of new Gram columns (written subᵀΦ, not Φᵀsub: the
-  transposed-operand product is 2–3× slower on XLA's CPU backend, docs/benchmarks.md)."""
-  return jnp.matmul(sub.T, phi, precision=HIGHEST)
+  return filled_state_kernel(ks, dictionary, obs, rho_s) * k_a[:, action].T
 
 
 def new_columns(ks: KernelSpec, dictionary: KernelDictionary, k_a, buffer: Buffer, old_rows, old_size, new_size,
@@ -540,7 +636,7 @@ def new_columns(ks: KernelSpec, dictionary: KernelDictionary, k_a, buffer: Buffe
       old = old.astype(_dtype())
       phi = features(ks, dictionary, k_a, rows.obs, rows.action, rho_s) * old[:, None]
       sub = phi[:, idx] * in_range[None, :]  # [B, W]
-      return block + _window_block(sub, phi), block_sum + jnp.sum(sub, axis=0)
+      return block + filled_left_product(ks, sub.T, phi, new_size), block_sum + jnp.sum(sub, axis=0)
 
     zero = (jnp.zeros((width, c), _dtype()), jnp.zeros((width,), _dtype()))
     block, block_sum = jax.lax.fori_loop(0, (old_rows + chunk - 1) // chunk, rows_block, zero)
@@ -580,7 +676,7 @@ def incremental_gram(ks: KernelSpec, state: KernelState, grown: KernelState, k_a
   phi_batch = features(ks, dictionary, k_a, batch.obs, batch.action, rho_s)
   if valid is not None:
     phi_batch = phi_batch * valid.astype(_dtype())[:, None]
-  gram = gram + jnp.matmul(phi_batch.T, phi_batch, precision=HIGHEST)
+  gram = gram + filled_gram(ks, phi_batch, phi_batch, new_size)
   return gram, state.feature_sum + col_sums + jnp.sum(phi_batch, axis=0)
 
 
