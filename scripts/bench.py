@@ -147,7 +147,7 @@ def main(argv=None):
                                                              _ints(args.buckets), _ints(args.column_block)):
       r = bench_train(dof, batch, args.iterations, args.kinematics, capacity, buckets, block)
       rows.append(r)
-      print(f"{dof:>4} {batch:>4} {r['iterations']:>3} {r['capacity']:>5} {r['buckets']:>4} {r['column_block']:>4} {r['compile_s']:>10.2f} {r['run_s']:>9.2f} "
+      print(f"{dof:>4} {batch:>4} {r['iterations']:>3} {r['capacity']:>5} {r['buckets']:>4} {str(r['column_block']):>4} {r['compile_s']:>10.2f} {r['run_s']:>9.2f} "
             f"{r['s_per_iteration']:>8.3f} {r['samples_per_s']:>11.0f} {r['dict_size_mean']:>7.1f} {r['dict_full']:>4} {r['success_ever']:>5.2f}", flush=True)
   prefs = []
   print(f"\nPsi(s, all actions), {args.pref_states} states: factorised vs naive")

@@ -94,7 +94,8 @@ def test_incremental_gram_equals_full_recomputation(x64, window, column_block):
 
 
 @pytest.mark.parametrize("capacity,setting,width", [(1024, 128, 128), (5000, 128, 125), (48, 128, 48), (4099, 128, 4099),
-                                                    (1024, 0, 1024), (40, 8, 8), (40, 7, 5), (96, 64, 48)])
+                                                    (1024, 0, 1024), (40, 8, 8), (40, 7, 5), (96, 64, 48),
+                                                    (1024, None, 128)])  # None: 128 on the CPU, where the tests run
 def test_column_block_is_a_divisor_of_the_capacity_or_the_capacity(capacity, setting, width):
   from dpp_jax.learners.kernel import column_block, kernel_spec
 

@@ -99,6 +99,7 @@ from dpp_jax.solvers import HIGHEST, Solution, masked_solve
 Target = Literal["dpp", "greedy"]
 Update = Literal["one_shot", "iterative"]
 TARGETS = ("dpp", "greedy")
+CPU_COLUMN_BLOCK = 128  # KernelConfig.column_block=None on the CPU backend (docs/benchmarks.md)
 BUCKET_GROWTH = 4  # capacity buckets b, 4b, 16b, …: each is one more copy of the iteration to compile
 UPDATES = ("one_shot", "iterative")
 
@@ -140,8 +141,11 @@ class KernelConfig:
       in-program half of what `buckets` does across programs, at no compile cost. The
       width used is the largest divisor of C not above it (`column_block`); 0, or a C
       without a divisor of at least a quarter of it, computes all C slots at once (the
-      unused ones are zero either way). Not in the thesis: a cost choice, exact up to
-      float rounding (tests/test_kdpp.py).
+      unused ones are zero either way). None (default): 128 on the CPU, 0 on a GPU or
+      TPU, as measured (docs/benchmarks.md: a fit at n = 5 2.3× faster on this project's
+      CPU; 100 runs on one H100 1.2× slower at n = 5 and 1.9× at n = 40 with the blocks,
+      where one wide product beats a loop of narrow ones). Not in the thesis: a cost
+      choice, exact up to float rounding (tests/test_kdpp.py).
     regularizer: the scale λ of the ridge term. ``"sigma2_n"``: λ = σ²·N, Alg. 4 line 13
       and the 1/N-normalised loss of eq. 3.22. ``"sigma2"``: λ = σ², as eqs. 3.23 and
       5.1–5.3 print it ([K + σ²I]⁻¹). The thesis writes both; with σ = 0.1 and N = 25 000
@@ -185,7 +189,7 @@ class KernelConfig:
   ridge: Literal["feature", "sor"] = "feature"
   gram: Literal["incremental", "full"] = "incremental"
   gram_window: int = 64
-  column_block: int = 128
+  column_block: int | None = None
   prior: Literal["zero", "mean", "min"] = "mean"
   regularizer: Literal["sigma2_n", "sigma2"] = "sigma2_n"
   ridge_centre: Literal["zero", "previous"] = "zero"
@@ -205,7 +209,8 @@ class KernelConfig:
     if self.gram not in ("incremental", "full"):
       raise ValueError(f"gram must be 'incremental' or 'full', got {self.gram!r}")
     check_positive_int("gram_window", self.gram_window)
-    check_positive_int("column_block", self.column_block, minimum=0)
+    if self.column_block is not None:
+      check_positive_int("column_block", self.column_block, minimum=0)
     if self.ridge not in ("feature", "sor"):
       raise ValueError(f"ridge must be 'feature' or 'sor', got {self.ridge!r}")
     if self.regularizer not in ("sigma2_n", "sigma2"):
@@ -359,10 +364,13 @@ def all_values(state: KernelState, k_s):
 
 
 def column_block(ks: KernelSpec) -> int:
-  """The static width of a block of dictionary slots (`KernelConfig.column_block`): the
-  largest divisor of C not above it, or C (one block) if that divisor is under a quarter of
-  the setting or the setting is 0."""
+  """The static width of a block of dictionary slots (`KernelConfig.column_block`; None:
+  `CPU_COLUMN_BLOCK` on the CPU backend, one block elsewhere): the largest divisor of C not
+  above it, or C (one block) if that divisor is under a quarter of the setting or the
+  setting is 0."""
   c, width = ks.capacity, ks.config.column_block
+  if width is None:
+    width = CPU_COLUMN_BLOCK if jax.default_backend() == "cpu" else 0
   if width == 0 or width >= c:
     return c
   divisor = max(d for d in range(1, width + 1) if c % d == 0)
