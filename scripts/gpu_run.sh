@@ -7,10 +7,10 @@
 # MuJoCo: carry the wheels (see gpu_session.sh for the pip download line) in .whl.
 #
 # What is still to run, one device call (<= 600 s) per line, most valuable first (docs/gpu.md):
-#   C="RHO_DOFS=10 RHO_ANGLES=relative RHO_A=3 RHO_S=0.7 RHO_TOL=0.1 RHO_SEEDS=50 RHO_OFFSET=100"; for x in \
-#     "--iterations 100 --min-pivot-ratio 1e-6" "--iterations 100 --min-pivot-ratio 1e-5" "--iterations 100 --capacity 2048"; \
-#     do env $C RHO_EXTRA="$x" READING_RHO_S_S=150 bash scripts/gpu_run.sh reading_rho_s; done
-#     # issue 15: does a platform-independent solve acceptance stop the full dictionaries' divergence (docs/results.md)?
+#   C="RHO_DOFS=10 RHO_ANGLES=relative RHO_A=3 RHO_S=0.7 RHO_TOL=0.1 RHO_SEEDS=50 RHO_OFFSET=100"
+#   env $C RHO_EXTRA="--iterations 100 --min-pivot-ratio 1e-6" READING_RHO_S_S=590 bash scripts/gpu_run.sh reading_rho_s
+#     # then 1e-5, one call each (session 16: 25 seeds ran past 420 s; --capacity 2048 done, docs/results.md)
+#     # issue 15: does a platform-independent solve acceptance stop the full dictionaries' divergence?
 #   RHO_DOFS=10 RHO_ANGLES=relative RHO_A=3 RHO_S=0.7 RHO_TOL=0.1 RHO_SEEDS=100 RHO_OFFSET=300 \
 #     bash scripts/gpu_run.sh reading_rho_s   # issue 15: the `reading` preset's rows at 100 runs (session 14 ran 30-50;
 #     RHO_DOFS=20 RHO_S=1.5 RHO_TOL=0.05, RHO_DOFS=40 RHO_S=2 RHO_TOL=0.05 likewise; 40 DOF x 100 may need 2 calls)
