@@ -176,10 +176,14 @@ def test_the_three_learners_share_everything_but_target_and_update():
     klspe(spec, capacity=0)
 
 
-def test_klspi_tol_sweep_under_one_capacity_matches_separate_runs():
+@pytest.mark.parametrize("column_block", [0, 8])
+def test_klspi_tol_sweep_under_one_capacity_matches_separate_runs(column_block):
+  """A vmapped TOL grid (dictionaries of different sizes in one program) equals its runs
+  one by one; with blocks of 8 slots each run's block loop under `vmap` runs to the
+  batch's largest trip count, which must add nothing to the smaller dictionaries."""
   env = LineWorld()
   cfg = TrainConfig(iterations=5, rollouts=3, steps=20)
-  train = make_train(env, klspi(env.spec, capacity=48), cfg)
+  train = make_train(env, klspi(env.spec, capacity=48, column_block=column_block), cfg)
   hp = HParams(eta_explore=1.0, gamma=0.9, sigma=0.1, state_bandwidth=2.0)
   sweep = make_sweep(hp, seeds=[0], grid={"tol": [0.02, 0.3, 0.9]})
   _, batched = run_sweep(train, sweep)
