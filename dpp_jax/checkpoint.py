@@ -73,8 +73,9 @@ _ADDED_LEARNER_FIELDS = {  # learner_config.type -> {field: value before it exis
 # Fields that change how a fit is computed, not what it computes (the state's shapes are the
 # same): the compare skips them, so a run resumes under another value, continuing equal up
 # to float rounding (KernelConfig.buckets runs the same fit at a smaller capacity,
-# KernelConfig.column_block computes its kernel rows in blocks of slots).
-_EXECUTION_FIELDS = frozenset({"learner_config.buckets", "learner_config.column_block"})
+# KernelConfig.column_block computes its kernel rows in blocks of slots, gram_window
+# gathers the Gram's new columns in windows of another width).
+_EXECUTION_FIELDS = frozenset({"learner_config.buckets", "learner_config.column_block", "learner_config.gram_window"})
 _VALID_PATH = "state.buffer.valid"  # Buffer.valid, the quarantine mask (dpp_jax.buffer)
 _ADDED_METRICS = {  # metric -> its value in the iterations saved before it existed
   "quarantined": 0,  # dpp_jax.buffer's quarantine: no sample was left out then

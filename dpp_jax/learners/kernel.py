@@ -132,7 +132,12 @@ class KernelConfig:
       hyperparameters); `tests/test_kdpp.py` checks the two agree. LSTD-Q's cross term
       ΦᵀΦ'_π depends on the greedy policy at s', which changes every iteration, so it is
       recomputed every iteration (O(N·C²)) whatever `gram` says.
-    gram_window: new dictionary columns are gathered in windows of this static width.
+    gram_window: new dictionary columns are gathered in windows of this static width; the
+      first window is summed inside `accumulate` at no extra read of the samples, the rest
+      with one more pass over them per window. 32 (64 before session 16): late in a run
+      an iteration adds a few entries and the window's width is its cost (fit 237 → 201
+      ms at 5 DOF, iteration 50), early at 40 DOF it adds hundreds and each window is a
+      pass (±7 % against 64 there; 16 was 11 % slower); docs/benchmarks.md.
     column_block: the kernel rows and the sample sums over them (Ψ at the reused
       samples, the Gram's new rows and columns, LSTD-Q's cross term) are computed in
       blocks of this many dictionary slots, and only over the blocks that hold entries
@@ -188,7 +193,7 @@ class KernelConfig:
   capacity: int = 1024
   ridge: Literal["feature", "sor"] = "feature"
   gram: Literal["incremental", "full"] = "incremental"
-  gram_window: int = 64
+  gram_window: int = 32
   column_block: int | None = None
   prior: Literal["zero", "mean", "min"] = "mean"
   regularizer: Literal["sigma2_n", "sigma2"] = "sigma2_n"
