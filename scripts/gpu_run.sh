@@ -15,7 +15,7 @@
 #     bash scripts/gpu_run.sh reading_rho_s   # issue 15: the `reading` preset's rows at 100 runs (session 14 ran 30-50;
 #     RHO_DOFS=20 RHO_S=1.5 RHO_TOL=0.05, RHO_DOFS=40 RHO_S=2 RHO_TOL=0.05 likewise; 40 DOF x 100 may need 2 calls)
 #   DEEP_DOFS=20,40 DEEP_SEEDS=10-29 bash scripts/gpu_run.sh deep deep_bench   # issue 18: relative angles from 20 DOF; speed at 40
-#   bash scripts/gpu_run.sh cap_thesis   # issue 15: the cap under the thesis reading, 10 fresh seeds per variant
+#   (cap_thesis ran on the CPU in session 16: docs/results_hand.md; the stage stays for a rerun at other settings)
 #   bash scripts/gpu_run.sh column_block   # issue 19: does the in-program column blocking pay on the GPU too?
 #   bash scripts/gpu_run.sh fig5_2   # issue 19: the whole Fig. 5.2 grid (5 n x 3 algorithms x 100 runs) in one call;
 #     GRID_DOFS / GRID_ALGOS take a part of it if the whole does not finish in 590 s
