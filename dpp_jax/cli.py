@@ -171,6 +171,22 @@ class _Parser(argparse.ArgumentParser):
     return super().format_help()
 
 
+def _add_kernel_flags(p: argparse.ArgumentParser) -> None:
+  """The kernel learners' static options (`KERNEL_OPTIONS`)."""
+  p.add_argument("--capacity", type=int, help="kernel dictionary capacity C")
+  p.add_argument("--buckets", type=int, help="kernel learners: smallest capacity bucket (default 1024; 0 runs every "
+                 "iteration at C): the loop works at B, 4B, … slots while the dictionary fits; each "
+                 "bucket is one more copy of the iteration to compile")
+  p.add_argument("--column-block", type=int, help="kernel learners: kernel rows in blocks of this many slots, over "
+                 "the filled ones only (default: 128 on the CPU, one block on a GPU; 0: one block)")
+  p.add_argument("--ridge", choices=["feature", "sor"], help="KDPP ridge form")
+  p.add_argument("--prior", choices=["zero", "mean", "min"], help="kernel learners: the value of Ψ away from data")
+  p.add_argument("--regularizer", choices=["sigma2_n", "sigma2"],
+                 help="kernel learners: ridge scale σ²·N (Alg. 4 line 13) or σ² (eqs. 5.1-5.3)")
+  p.add_argument("--ridge-centre", choices=["zero", "previous"],
+                 help="kernel learners: the ridge pulls α to 0 (eqs. 5.1-5.3) or to the previous iterate's α")
+
+
 def build_parser() -> argparse.ArgumentParser:
   p = _Parser(prog="dpp-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--env", default="reacher", help="environment (default: reacher)")
@@ -192,18 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
                  help="first seed (default 0): choose settings on some seeds, report them on others")
   for flag, field in HPARAM_FLAGS.items():
     p.add_argument(f"--{flag}", type=_float_list, help=f"{field} (comma-separated list sweeps)")
-  p.add_argument("--capacity", type=int, help="kernel dictionary capacity C")
-  p.add_argument("--buckets", type=int, help="kernel learners: smallest capacity bucket (default 1024; 0 runs every "
-                 "iteration at C): the loop works at B, 4B, … slots while the dictionary fits; each "
-                 "bucket is one more copy of the iteration to compile")
-  p.add_argument("--column-block", type=int, help="kernel learners: kernel rows in blocks of this many slots, over "
-                 "the filled ones only (default: 128 on the CPU, one block on a GPU; 0: one block)")
-  p.add_argument("--ridge", choices=["feature", "sor"], help="KDPP ridge form")
-  p.add_argument("--prior", choices=["zero", "mean", "min"], help="kernel learners: the value of Ψ away from data")
-  p.add_argument("--regularizer", choices=["sigma2_n", "sigma2"],
-                 help="kernel learners: ridge scale σ²·N (Alg. 4 line 13) or σ² (eqs. 5.1-5.3)")
-  p.add_argument("--ridge-centre", choices=["zero", "previous"],
-                 help="kernel learners: the ridge pulls α to 0 (eqs. 5.1-5.3) or to the previous iterate's α")
+  _add_kernel_flags(p)
   p.add_argument("--stop-at-success", action="store_true",
                  help="the thesis's protocol: a run keeps its state from its first successful test on")
   p.add_argument("--keep-best", action="store_true",

@@ -550,6 +550,14 @@ def window_slots(ks: KernelSpec, start, end):
   return jnp.minimum(idx, ks.capacity - 1), (idx < end).astype(_dtype())
 
 
+def window_columns(ks: KernelSpec, phi, idx, in_range, size):
+  """One chunk's share of a window of new Gram columns: ([W, C] Σ_n φ_n[idx] φ_nᵀ,
+  [W] Σ_n φ_n[idx]) for [B, C] φ (rows that must not count already zeroed) and the
+  window's slots (`window_slots`); `size` bounds the filled column blocks."""
+  sub = phi[:, idx] * in_range[None, :]  # [B, W]
+  return filled_left_product(ks, sub.T, phi, size), jnp.sum(sub, axis=0)
+
+
 def accumulate_chunk(ks: KernelSpec, grown: KernelState, k_a, rows: Transitions, valid, rho_s, hp: HParams,
                      sums: _Sums, filled=None, window=None) -> _Sums:
   """The sums of steps 2–3 over one chunk of reused samples (`valid` [B] 0/1 weights;
@@ -581,10 +589,8 @@ def accumulate_chunk(ks: KernelSpec, grown: KernelState, k_a, rows: Transitions,
                          phi_sum=sums.phi_sum + jnp.sum(phi_w, axis=0))
   elif window is not None:
     idx, in_range, old = window
-    phi_old = phi * old[:, None]
-    sub = phi_old[:, idx] * in_range[None, :]  # [B, W]
-    sums = sums._replace(new_cols=sums.new_cols + filled_left_product(ks, sub.T, phi_old, size),
-                         new_col_sum=sums.new_col_sum + jnp.sum(sub, axis=0))
+    cols, col_sum = window_columns(ks, phi * old[:, None], idx, in_range, size)
+    sums = sums._replace(new_cols=sums.new_cols + cols, new_col_sum=sums.new_col_sum + col_sum)
   y_valid = jnp.where(valid > 0, y, 0.0)  # statistics over valid targets only
   return sums._replace(y_sum=sums.y_sum + jnp.sum(y_valid), y_sq=sums.y_sq + jnp.sum(y_valid**2),
                        y_min=jnp.minimum(sums.y_min, jnp.min(jnp.where(valid > 0, y, jnp.inf))),
@@ -622,24 +628,22 @@ def features(ks: KernelSpec, dictionary: KernelDictionary, k_a, obs, action, rho
 
 
 def new_columns(ks: KernelSpec, dictionary: KernelDictionary, k_a, buffer: Buffer, old_rows, old_size, new_size,
-                width: int, chunk: int, rho_s, start=None):
+                chunk: int, rho_s, start=None):
   """Σ over the earlier iterations' samples of φ_n φ_n[new]ᵀ and φ_n[new]: the Gram's new
-  columns, in windows of `width` new slots (outer loop) × chunks of rows (inner loop);
+  columns, in windows of `gram_window` new slots (outer loop) × chunks of rows (inner loop);
   quarantined rows (`buffer_valid_mask`) weigh 0. `start` (default `old_size`): the first
   new slot to gather (the slots before it came from `accumulate`'s fused window).
 
   Returns:
     ([C, C] with the new columns filled, [C] Σ φ_n on the new slots).
   """
-  c = ks.capacity
+  c, width = ks.capacity, gram_window(ks)
   mask = buffer_valid_mask(buffer)
   start = old_size if start is None else start
 
   def window(w, acc):
     cols, sums = acc
-    idx = start + w * width + jnp.arange(width, dtype=jnp.int32)
-    in_range = (idx < new_size).astype(_dtype())
-    idx = jnp.minimum(idx, c - 1)
+    idx, in_range = window_slots(ks, start + w * width, new_size)
 
     def rows_block(i, block_acc):
       block, block_sum = block_acc
@@ -648,8 +652,8 @@ def new_columns(ks: KernelSpec, dictionary: KernelDictionary, k_a, buffer: Buffe
         mask, i * chunk, chunk, 0)
       old = old.astype(_dtype())
       phi = features(ks, dictionary, k_a, rows.obs, rows.action, rho_s) * old[:, None]
-      sub = phi[:, idx] * in_range[None, :]  # [B, W]
-      return block + filled_left_product(ks, sub.T, phi, new_size), block_sum + jnp.sum(sub, axis=0)
+      cols, col_sum = window_columns(ks, phi, idx, in_range, new_size)
+      return block + cols, block_sum + col_sum
 
     zero = (jnp.zeros((width, c), _dtype()), jnp.zeros((width,), _dtype()))
     block, block_sum = jax.lax.fori_loop(0, (old_rows + chunk - 1) // chunk, rows_block, zero)
@@ -677,8 +681,8 @@ def incremental_gram(ks: KernelSpec, state: KernelState, grown: KernelState, k_a
   old_size, new_size = state.dictionary.size, dictionary.size
   width = gram_window(ks)
   start = old_size if sums is None else old_size + width
-  cols, col_sums = new_columns(ks, dictionary, k_a, buffer, buffer.size - chunk, old_size, new_size, width, chunk,
-                               rho_s, start=start)
+  cols, col_sums = new_columns(ks, dictionary, k_a, buffer, buffer.size - chunk, old_size, new_size, chunk, rho_s,
+                               start=start)
   if sums is not None:
     idx, _ = window_slots(ks, old_size, new_size)  # out-of-range slots hold zeros (`accumulate_chunk`)
     cols, col_sums = cols.at[:, idx].add(sums.new_cols.T), col_sums.at[idx].add(sums.new_col_sum)
