@@ -16,6 +16,7 @@ import pathlib
 import runpy
 import subprocess
 import sys
+import time
 import uuid
 
 import pytest
@@ -53,6 +54,9 @@ def test_processes_with_finds_a_marked_process():
   child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"],
                            env={**os.environ, MARKER: marker.split("=", 1)[1]})
   try:
+    deadline = time.monotonic() + 10  # the child's /proc environ can read empty just after exec
+    while processes_with(marker) != [child.pid] and time.monotonic() < deadline:
+      time.sleep(0.05)
     assert processes_with(marker) == [child.pid]
   finally:
     child.kill()
