@@ -13,11 +13,13 @@ the normal equations do not.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
+from jax import custom_batching
 
 HIGHEST = jax.lax.Precision.HIGHEST
 
@@ -107,22 +109,32 @@ def masked_solve(matrix, rhs, mask=None, reg=0.0, *, penalty=None, symmetric: bo
     `Solution(x [M], jitter [])`.
   """
   a, b, used = _masked_system(matrix, rhs, mask, reg, penalty)
+  return _jittered(functools.partial(_factor_solve, symmetric, min_pivot_ratio), a, b, used, jitter_levels)
+
+
+def _factor_solve(symmetric, min_pivot_ratio, a, b, used, shift):
+  """(x, accepted) of (a + shift·diag(used)) x = b: `masked_solve`'s one attempt."""
+  aj = a + shift * jnp.diag(used)
+  if min_pivot_ratio <= 0:
+    x = spd_solve(aj, b) if symmetric else jnp.linalg.solve(aj, b)
+    return x, jnp.all(jnp.isfinite(x))
+  if symmetric:
+    factor = jnp.linalg.cholesky(aj)
+    x, pivots = jsl.cho_solve((factor, True), b), jnp.diagonal(factor) ** 2
+  else:
+    lu, piv = jsl.lu_factor(aj)
+    x, pivots = jsl.lu_solve((lu, piv), b), jnp.diagonal(lu)
+  return x, jnp.all(jnp.isfinite(x)) & (pivot_ratio(pivots, used) >= min_pivot_ratio)
+
+
+def _jittered(factor_solve, a, b, used, jitter_levels) -> Solution:
+  """`factor_solve(a, b, used, shift)` at shift = level · mean(diag A_used) for the levels
+  in turn, until one is accepted (or the last)."""
   scale = jnp.sum(jnp.diagonal(a) * used) / jnp.maximum(jnp.sum(used), 1.0)
   levels = jnp.asarray(jitter_levels, a.dtype)
 
   def attempt(level):
-    """(x, accepted) of the system jittered at `level`."""
-    aj = a + (level * scale) * jnp.diag(used)
-    if min_pivot_ratio <= 0:
-      x = spd_solve(aj, b) if symmetric else jnp.linalg.solve(aj, b)
-      return x, jnp.all(jnp.isfinite(x))
-    if symmetric:
-      factor = jnp.linalg.cholesky(aj)
-      x, pivots = jsl.cho_solve((factor, True), b), jnp.diagonal(factor) ** 2
-    else:
-      lu, piv = jsl.lu_factor(aj)
-      x, pivots = jsl.lu_solve((lu, piv), b), jnp.diagonal(lu)
-    return x, jnp.all(jnp.isfinite(x)) & (pivot_ratio(pivots, used) >= min_pivot_ratio)
+    return factor_solve(a, b, used, level * scale)
 
   def retry(carry):
     k, _, _ = carry
@@ -134,6 +146,84 @@ def masked_solve(matrix, rhs, mask=None, reg=0.0, *, penalty=None, symmetric: bo
 
   k, x, _ = jax.lax.while_loop(failed, retry, (jnp.zeros((), jnp.int32), *attempt(levels[0])))
   return Solution(x=x, jitter=levels[k])
+
+
+# The prefix solve: a masked system whose used features are the first `size` of C (the
+# kernel dictionary's slots) is block diagonal, [A_mm 0; 0 I], for every m ≥ size. Its
+# solution is `masked_solve` of the leading m × m block, zero-padded, at (m/C)³ of the cost.
+# m is static (a `jax.lax.switch` over `prefix_sizes`); under `vmap` a batched switch index
+# would run every branch, so the custom batching rule below takes the batch's largest index
+# instead (as a `while_loop` under `vmap` runs to the batch's longest trip count).
+
+PREFIX_LEVELS = 3  # prefix solves factor C/4, C/2 or C slots
+
+
+def prefix_sizes(capacity: int, block: int, levels: int = PREFIX_LEVELS) -> tuple[int, ...]:
+  """The static leading sizes a prefix solve chooses among: C/2^k for k < `levels`, none
+  below `block` (``block >= C``: C alone). Each size is one more solve to compile (~0.3 s
+  each on this project's CPU), so they are few and far apart: a 320-entry dictionary at
+  C = 1024 factors 512 slots, 1/8 of the full factorisation's cost."""
+  if block <= 0 or block >= capacity:
+    return (capacity,)
+  return tuple(sorted({capacity >> k for k in range(levels) if capacity >> k >= block}))
+
+
+def prefix_index(sizes: tuple[int, ...], size):
+  """The index of the smallest of `sizes` holding `size` slots (0 for an empty prefix)."""
+  return jnp.searchsorted(jnp.asarray(sizes, jnp.int32), jnp.asarray(size, jnp.int32), side="left").clip(
+    0, len(sizes) - 1)
+
+
+@functools.lru_cache(maxsize=None)
+def _prefix_factor_solve(sizes, symmetric, min_pivot_ratio):
+  """One attempt of the prefix solve: a `switch` over `sizes` of `_factor_solve` on the
+  leading block, batched by the rule below (one per static configuration)."""
+
+  def leading(m, a, b, used, shift):
+    """`_factor_solve` of the leading m × m block over any leading batch dims, x zero-padded."""
+    one = functools.partial(_factor_solve, symmetric, min_pivot_ratio)
+    sub = lambda a, b, used, shift: one(a[:m, :m], b[:m], used[:m], shift)  # noqa: E731
+    for _ in range(b.ndim - 1):
+      sub = jax.vmap(sub)
+    x, accepted = sub(a, b, used, shift)
+    return jnp.pad(x, [(0, 0)] * (b.ndim - 1) + [(0, b.shape[-1] - m)]), accepted
+
+  @custom_batching.custom_vmap
+  def factor_solve(index, a, b, used, shift):
+    return jax.lax.switch(index, [functools.partial(leading, m) for m in sizes], a, b, used, shift)
+
+  @factor_solve.def_vmap
+  def batched(axis_size, in_batched, index, *operands):
+    index_batched, *operands_batched = in_batched
+    if index_batched:
+      index = jnp.max(index)
+    operands = [x if batched else jnp.broadcast_to(x, (axis_size, *x.shape))
+                for x, batched in zip(operands, operands_batched)]
+    return factor_solve(index, *operands), (True, True)
+
+  return factor_solve
+
+
+def prefix_masked_solve(matrix, rhs, size, reg=0.0, *, block: int, penalty=None, symmetric: bool = True,
+                        jitter_levels=JITTER_LEVELS, min_pivot_ratio: float = 0.0) -> Solution:
+  """`masked_solve` with the mask ``arange(C) < size`` (a prefix), at the cost of the
+  smallest leading block of `prefix_sizes(C, block)` that holds it.
+
+  The result is `masked_solve`'s: the same system, factored without its identity tail
+  (equal to float rounding; the jitter's scale is the used block's mean diagonal either
+  way). Under `vmap` every run factors the batch's largest block. `block` is static;
+  ``block >= C`` is the plain `masked_solve`.
+  """
+  c = rhs.shape[-1]
+  mask = jnp.arange(c, dtype=jnp.int32) < jnp.asarray(size).astype(jnp.int32)
+  sizes = prefix_sizes(c, block)
+  if len(sizes) == 1:
+    return masked_solve(matrix, rhs, mask, reg, penalty=penalty, symmetric=symmetric, jitter_levels=jitter_levels,
+                        min_pivot_ratio=min_pivot_ratio)
+  a, b, used = _masked_system(matrix, rhs, mask, reg, penalty)
+  factor_solve = _prefix_factor_solve(sizes, symmetric, float(min_pivot_ratio))
+  index = prefix_index(sizes, size)
+  return _jittered(lambda a, b, used, shift: factor_solve(index, a, b, used, shift), a, b, used, jitter_levels)
 
 
 def masked_ridge_solve(gram_matrix, rhs, reg, mask=None):

@@ -94,12 +94,13 @@ from dpp_jax.dictionary import KernelDictionary, dictionary_center, dictionary_i
 from dpp_jax.env import EnvSpec
 from dpp_jax.hparams import HParams, check_positive_int
 from dpp_jax.learners.base import CapacityPlan, Learner, target_range_for
-from dpp_jax.solvers import HIGHEST, Solution, masked_solve
+from dpp_jax.solvers import HIGHEST, Solution, prefix_masked_solve
 
 Target = Literal["dpp", "greedy"]
 Update = Literal["one_shot", "iterative"]
 TARGETS = ("dpp", "greedy")
 CPU_COLUMN_BLOCK = 128  # KernelConfig.column_block=None on the CPU backend (docs/benchmarks.md)
+CPU_CHUNK_ROWS = 1024  # KernelConfig.chunk_rows=None on the CPU backend (docs/benchmarks.md)
 BUCKET_GROWTH = 4  # capacity buckets b, 4b, 16b, …: each is one more copy of the iteration to compile
 UPDATES = ("one_shot", "iterative")
 
@@ -151,6 +152,15 @@ class KernelConfig:
       CPU; 100 runs on one H100 1.2× slower at n = 5 and 1.9× at n = 40 with the blocks,
       where one wide product beats a loop of narrow ones). Not in the thesis: a cost
       choice, exact up to float rounding (tests/test_kdpp.py).
+    chunk_rows: the sums over the reused samples (`accumulate`, and the Gram's new
+      columns) run in chunks of whole iterations' batches, as many as fit in this many
+      rows (`sample_chunk`; 0, or fewer rows than one batch: one batch per chunk).
+      Fewer, larger chunks give XLA larger products and fewer loop steps; each chunk's
+      [rows, C] features are temporaries, which under `vmap` on a GPU multiply by the
+      batch of runs. None (default): 1024 on the CPU (two batches of 500: fits 10–20 %
+      faster at 5 and 10 DOF than one batch, and than 2000 rows, whose [rows, C] chunk no
+      longer stays in cache; docs/benchmarks.md), one batch on a GPU or TPU. Exact up to
+      float rounding (the order of the sums).
     regularizer: the scale λ of the ridge term. ``"sigma2_n"``: λ = σ²·N, Alg. 4 line 13
       and the 1/N-normalised loss of eq. 3.22. ``"sigma2"``: λ = σ², as eqs. 3.23 and
       5.1–5.3 print it ([K + σ²I]⁻¹). The thesis writes both; with σ = 0.1 and N = 25 000
@@ -195,6 +205,7 @@ class KernelConfig:
   gram: Literal["incremental", "full"] = "incremental"
   gram_window: int = 32
   column_block: int | None = None
+  chunk_rows: int | None = None
   prior: Literal["zero", "mean", "min"] = "mean"
   regularizer: Literal["sigma2_n", "sigma2"] = "sigma2_n"
   ridge_centre: Literal["zero", "previous"] = "zero"
@@ -216,6 +227,8 @@ class KernelConfig:
     check_positive_int("gram_window", self.gram_window)
     if self.column_block is not None:
       check_positive_int("column_block", self.column_block, minimum=0)
+    if self.chunk_rows is not None:
+      check_positive_int("chunk_rows", self.chunk_rows, minimum=0)
     if self.ridge not in ("feature", "sor"):
       raise ValueError(f"ridge must be 'feature' or 'sor', got {self.ridge!r}")
     if self.regularizer not in ("sigma2_n", "sigma2"):
@@ -382,6 +395,29 @@ def column_block(ks: KernelSpec) -> int:
   return divisor if 4 * divisor >= width else c
 
 
+def sample_chunk(ks: KernelSpec, batch: int) -> int:
+  """The static rows per step of the sums over the reused samples
+  (`KernelConfig.chunk_rows`; None: `CPU_CHUNK_ROWS` on the CPU backend, one batch
+  elsewhere): g·batch for the largest g ≥ 1 with g·batch ≤ the setting. It depends on
+  the batch alone, not on the buffer's length (the run's T), so a run continued to more
+  iterations sums its samples in the same chunks as one run of that length."""
+  setting = ks.config.chunk_rows
+  if setting is None:
+    setting = CPU_CHUNK_ROWS if jax.default_backend() == "cpu" else 0
+  return max(1, setting // batch) * batch
+
+
+def chunked_rows(buffer: Buffer, mask, chunk: int):
+  """(the buffer's samples, `mask`) padded with zero rows of weight 0 to a multiple of
+  `chunk` (a copy only when the buffer is not one already): `dynamic_slice` would clamp
+  a last chunk that runs past the end and count its rows twice."""
+  pad = -mask.shape[0] % chunk
+  if not pad:
+    return buffer.data, mask
+  grow = lambda x: jnp.pad(x, [(0, pad)] + [(0, 0)] * (x.ndim - 1))  # noqa: E731
+  return jax.tree.map(grow, buffer.data), grow(mask)
+
+
 def filled_blocks(ks: KernelSpec, size):
   """The number of column blocks that hold the first `size` slots (a dynamic trip count)."""
   width = column_block(ks)
@@ -522,9 +558,9 @@ def grow(ks: KernelSpec, state: KernelState, batch: Transitions, hp: HParams, va
   return grown, k_a, num_added
 
 
-def buffer_rows(buffer: Buffer, i, chunk: int):
-  """Rows [i·chunk, (i+1)·chunk) of the buffer's samples."""
-  return jax.tree.map(lambda x: jax.lax.dynamic_slice_in_dim(x, i * chunk, chunk, 0), buffer.data)
+def buffer_rows(data: Transitions, i, chunk: int):
+  """Rows [i·chunk, (i+1)·chunk) of a buffer's samples (`Buffer.data`)."""
+  return jax.tree.map(lambda x: jax.lax.dynamic_slice_in_dim(x, i * chunk, chunk, 0), data)
 
 
 def _empty_sums(ks: KernelSpec) -> _Sums:
@@ -601,9 +637,9 @@ def accumulate_chunk(ks: KernelSpec, grown: KernelState, k_a, rows: Transitions,
 
 def accumulate(ks: KernelSpec, grown: KernelState, k_a, buffer: Buffer, chunk: int, hp: HParams,
                old_size=None) -> _Sums:
-  """`accumulate_chunk` over the buffer in chunks of one iteration's size (only the
-  filled chunks run: a dynamic trip count); rows weigh `buffer_valid_mask` (filled and
-  not quarantined). `old_size` (the dictionary's size before `grow`; incremental Gram
+  """`accumulate_chunk` over the buffer in chunks of `sample_chunk` rows, whole batches
+  of `chunk` (only the filled chunks run: a dynamic trip count); rows weigh
+  `buffer_valid_mask` (filled and not quarantined). `old_size` (the dictionary's size before `grow`; incremental Gram
   only) also sums the first window of new Gram columns over the rows before the newest
   chunk (`_Sums.new_cols`)."""
   rho_s, _ = bandwidths(ks, hp)
@@ -612,12 +648,15 @@ def accumulate(ks: KernelSpec, grown: KernelState, k_a, buffer: Buffer, chunk: i
   if fused:
     idx, in_range = window_slots(ks, old_size, grown.dictionary.size)
 
+  newest, chunk = chunk, sample_chunk(ks, chunk)
+  data, mask = chunked_rows(buffer, mask, chunk)
+
   def body(i, sums):
     valid = jax.lax.dynamic_slice_in_dim(mask, i * chunk, chunk, 0)
     index = i * chunk + jnp.arange(chunk, dtype=jnp.int32)
     filled = (index < buffer.size).astype(_dtype())
-    window = (idx, in_range, valid * (index < buffer.size - chunk).astype(_dtype())) if fused else None
-    return accumulate_chunk(ks, grown, k_a, buffer_rows(buffer, i, chunk), valid, rho_s, hp, sums, filled, window)
+    window = (idx, in_range, valid * (index < buffer.size - newest).astype(_dtype())) if fused else None
+    return accumulate_chunk(ks, grown, k_a, buffer_rows(data, i, chunk), valid, rho_s, hp, sums, filled, window)
 
   return jax.lax.fori_loop(0, (buffer.size + chunk - 1) // chunk, body, _empty_sums(ks))
 
@@ -638,7 +677,8 @@ def new_columns(ks: KernelSpec, dictionary: KernelDictionary, k_a, buffer: Buffe
     ([C, C] with the new columns filled, [C] Σ φ_n on the new slots).
   """
   c, width = ks.capacity, gram_window(ks)
-  mask = buffer_valid_mask(buffer)
+  chunk = sample_chunk(ks, chunk)
+  data, mask = chunked_rows(buffer, buffer_valid_mask(buffer), chunk)
   start = old_size if start is None else start
 
   def window(w, acc):
@@ -647,7 +687,7 @@ def new_columns(ks: KernelSpec, dictionary: KernelDictionary, k_a, buffer: Buffe
 
     def rows_block(i, block_acc):
       block, block_sum = block_acc
-      rows = buffer_rows(buffer, i, chunk)
+      rows = buffer_rows(data, i, chunk)
       old = ((i * chunk + jnp.arange(chunk, dtype=jnp.int32)) < old_rows) & jax.lax.dynamic_slice_in_dim(
         mask, i * chunk, chunk, 0)
       old = old.astype(_dtype())
@@ -727,10 +767,10 @@ def solve(ks: KernelSpec, gram, phi_sum, sums: _Sums, offset, dictionary: Kernel
   if ks.config.ridge_centre == "previous":  # argmin ‖…‖² + λ(α − α_k)ᵀP(α − α_k): B + λPα_k
     pull = alpha_previous if penalty is None else jnp.matmul(penalty, alpha_previous, precision=HIGHEST)
     rhs = rhs + reg * pull
-  if ks.lstd:
-    return masked_solve(gram - hp.gamma * sums.cross, rhs, dictionary.mask, reg, penalty=penalty, symmetric=False,
-                        min_pivot_ratio=ks.config.min_pivot_ratio)
-  return masked_solve(gram, rhs, dictionary.mask, reg, penalty=penalty, min_pivot_ratio=ks.config.min_pivot_ratio)
+  matrix = gram - hp.gamma * sums.cross if ks.lstd else gram
+  # The used slots are the prefix [0, size): factor only the leading blocks that hold it.
+  return prefix_masked_solve(matrix, rhs, dictionary.size, reg, block=column_block(ks), penalty=penalty,
+                             symmetric=not ks.lstd, min_pivot_ratio=ks.config.min_pivot_ratio)
 
 
 def update(ks: KernelSpec, state: KernelState, alpha, offset, hp: HParams):
