@@ -196,8 +196,10 @@ class KernelConfig:
       it is retried at the next jitter level. 0 (default) accepts any finite solve. On
       the GPU a float32 Cholesky of the 4096-slot KDPP system gets through at jitter 0
       where the CPU's fails and moves to 1e-5–1e-4; the runs whose targets then diverged
-      took jitter 0 far more often (docs/results.md, "What makes the full dictionaries
-      diverge"). A library option, not in the thesis.
+      took jitter 0 far more often. Measured as an intervention (C = 2048, 25 runs): a floor
+      of 1e-6 leaves 24 of 25 runs diverging and 1e-5 leaves 8, where float64 leaves none
+      (docs/results.md, "What makes the full dictionaries diverge"). A library option, not
+      in the thesis.
   """
 
   capacity: int = 1024
