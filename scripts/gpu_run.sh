@@ -7,18 +7,17 @@
 # MuJoCo: carry the wheels (see gpu_session.sh for the pip download line) in .whl.
 #
 # What is still to run, one device call (<= 600 s) per line, most valuable first (docs/gpu.md):
-#   C="RHO_DOFS=10 RHO_ANGLES=relative RHO_A=3 RHO_S=0.7 RHO_TOL=0.1 RHO_SEEDS=50 RHO_OFFSET=100"
-#   env $C RHO_EXTRA="--iterations 100 --min-pivot-ratio 1e-6" READING_RHO_S_S=590 bash scripts/gpu_run.sh reading_rho_s
-#     # then 1e-5, one call each (session 16: 25 seeds ran past 420 s; --capacity 2048 done, docs/results.md)
-#     # issue 15: does a platform-independent solve acceptance stop the full dictionaries' divergence?
+#   (session 17 ran the min_pivot_ratio and --x64 rows at C = 2048: float64 stops the divergence,
+#    docs/results.md; a float64 row at C = 4096 on 50 seeds is the natural next one:
+#    RHO_EXTRA="--iterations 100 --x64", RHO_SEEDS=50 RHO_OFFSET=100)
 #   RHO_DOFS=10 RHO_ANGLES=relative RHO_A=3 RHO_S=0.7 RHO_TOL=0.1 RHO_SEEDS=100 RHO_OFFSET=300 \
 #     bash scripts/gpu_run.sh reading_rho_s   # issue 15: the `reading` preset's rows at 100 runs (session 14 ran 30-50;
 #     RHO_DOFS=20 RHO_S=1.5 RHO_TOL=0.05, RHO_DOFS=40 RHO_S=2 RHO_TOL=0.05 likewise; 40 DOF x 100 may need 2 calls)
 #   DEEP_DOFS=20,40 DEEP_SEEDS=10-29 bash scripts/gpu_run.sh deep deep_bench   # issue 18: relative angles from 20 DOF; speed at 40
 #   (cap_thesis ran on the CPU in session 16: docs/results_hand.md; the stage stays for a rerun at other settings)
-#   bash scripts/gpu_run.sh column_block   # issue 19: does the in-program column blocking pay on the GPU too?
-#   bash scripts/gpu_run.sh fig5_2   # issue 19: the whole Fig. 5.2 grid (5 n x 3 algorithms x 100 runs) in one call;
-#     GRID_DOFS / GRID_ALGOS take a part of it if the whole does not finish in 590 s
+#   bash scripts/gpu_run.sh roofline   # issue 19: the roofline on the card
+#   GRID_DOFS=20 GRID_ALGOS=klspi,klspe bash scripts/gpu_run.sh fig5_2   # issue 19: the rest of Fig. 5.2 (session
+#     17 ran n <= 10 and KDPP at 20 DOF in one call; KLSPI at 20 DOF alone ran past 5.5 min); then GRID_DOFS=40
 #   READING_DOFS=20 READING_SEEDS=25 bash scripts/gpu_run.sh reading_kdpp   # issue 15; 200 runs at 20 DOF need
 #       107 GiB (session 13, out of an H100's memory): 25 seeds x 2 action widths = 50 runs fit
 #   CAP_TUNED_S=200 bash scripts/gpu_run.sh ch5_20_kdpp bench_pref finger cap_tuned   # issue 2; hand timings
@@ -63,6 +62,9 @@ for s in "$@"; do
     # issue 19: the kernel rows in blocks of 128 filled slots (KernelConfig.column_block) against one block, on the card.
     column_block) stage column_block 300 python3 scripts/bench.py --dofs 5,40 --batch 100 --iterations 10 \
                     --kinematics analytic --column-block 0,128 --pref-capacity "" --json /tmp/res/bench_column_block.json ;;
+    # issue 19, item 1: the roofline table on the card (FLOPs and bytes per operation against measured ceilings).
+    roofline) stage roofline 300 python3 scripts/roofline.py --dofs 5,20,40 --capacity 1024,4096 \
+                --json /tmp/res/roofline_gpu.json ;;
     bench40) stage bench40 100 python3 scripts/bench.py --dofs 40 --batch 1 --kinematics analytic \
                --pref-states 50000 --pref-capacity 1024,4096 --json /tmp/res/bench_gpu_40.json ;;
     # issue 19, item 4: Fig. 5.2 complete; each cell's 100 runs split into calls that fit the card
