@@ -360,7 +360,7 @@ def group(n, c, n_samples, args, rows_out, ceil):
   def old_gram(buf, d, ka):
     def body(i, acc):
       g, fs = acc
-      rows = kernel.buffer_rows(buf, i, b)
+      rows = kernel.buffer_rows(buf.data, i, b)
       phi = kernel.features(ks0, d, ka, rows.obs, rows.action, rho_s)
       return g + solvers.gram(phi), fs + jnp.sum(phi, 0)
     g, fs = jax.lax.fori_loop(0, sub_chunks, body, (jnp.zeros((c, c)), jnp.zeros((c,))))
@@ -372,7 +372,7 @@ def group(n, c, n_samples, args, rows_out, ceil):
                              gram=g_old, feature_sum=fs_old)
 
   # Learner-independent rows ---------------------------------------------------------
-  rows0 = kernel.buffer_rows(buffer, 0, b)
+  rows0 = kernel.buffer_rows(buffer.data, 0, b)
   valid_b = jnp.ones((b,), bool)
 
   # Every array is an argument of the timed function (no closed-over constants to fold).
