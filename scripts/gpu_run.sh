@@ -16,8 +16,8 @@
 #   DEEP_DOFS=20,40 DEEP_SEEDS=10-29 bash scripts/gpu_run.sh deep deep_bench   # issue 18: relative angles from 20 DOF; speed at 40
 #   (cap_thesis ran on the CPU in session 16: docs/results_hand.md; the stage stays for a rerun at other settings)
 #   bash scripts/gpu_run.sh roofline   # issue 19: the roofline on the card
-#   GRID_DOFS=20 GRID_ALGOS=klspi,klspe bash scripts/gpu_run.sh fig5_2   # issue 19: the rest of Fig. 5.2 (session
-#     17 ran n <= 10 and KDPP at 20 DOF in one call; KLSPI at 20 DOF alone ran past 5.5 min); then GRID_DOFS=40
+#   GRID_DOFS=20 GRID_ALGOS=klspi bash scripts/gpu_run.sh fig5_2   # issue 19: the rest of Fig. 5.2 (session 17 ran
+#     n <= 10, KDPP and KLSPE at 20 DOF; KLSPI at 20 DOF alone ran past 5.5 min); then GRID_DOFS=40
 #   READING_DOFS=20 READING_SEEDS=25 bash scripts/gpu_run.sh reading_kdpp   # issue 15; 200 runs at 20 DOF need
 #       107 GiB (session 13, out of an H100's memory): 25 seeds x 2 action widths = 50 runs fit
 #   CAP_TUNED_S=200 bash scripts/gpu_run.sh ch5_20_kdpp bench_pref finger cap_tuned   # issue 2; hand timings
