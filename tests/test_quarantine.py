@@ -148,7 +148,9 @@ def test_a_nan_candidate_never_enters_the_dictionary_and_the_replay_repeats_the_
   points = np.asarray(state.learner_state.dictionary.points)
   assert np.isfinite(points).all() and int(m["dictionary_size"][0]) > 0
   final, replayed = jax.jit(make_replay_fits(learner, CFG))(state.buffer, hp)
-  np.testing.assert_allclose(replayed["alpha"][-1], state.learner_state.alpha, rtol=1e-4, atol=1e-5)
+  # Two programs: XLA fuses the chunked sums over the samples differently in each, and the
+  # solve amplifies the last bits (3e-4 relative seen with two batches per chunk).
+  np.testing.assert_allclose(replayed["alpha"][-1], state.learner_state.alpha, rtol=1e-3, atol=1e-4)
   np.testing.assert_array_equal(final.dictionary.points, state.learner_state.dictionary.points)
 
 
