@@ -74,10 +74,10 @@ _ADDED_LEARNER_FIELDS = {  # learner_config.type -> {field: value before it exis
 # same): the compare skips them, so a run resumes under another value, continuing equal up
 # to float rounding (KernelConfig.buckets runs the same fit at a smaller capacity,
 # KernelConfig.column_block computes its kernel rows in blocks of slots, gram_window
-# gathers the Gram's new columns in windows of another width, chunk_rows sums the samples
+# gathers the Gram's new columns in windows of another width, chunk_batches sums the samples
 # in chunks of another size).
 _EXECUTION_FIELDS = frozenset({"learner_config.buckets", "learner_config.column_block", "learner_config.gram_window",
-                               "learner_config.chunk_rows"})
+                               "learner_config.chunk_batches"})
 _VALID_PATH = "state.buffer.valid"  # Buffer.valid, the quarantine mask (dpp_jax.buffer)
 _ADDED_METRICS = {  # metric -> its value in the iterations saved before it existed
   "quarantined": 0,  # dpp_jax.buffer's quarantine: no sample was left out then

@@ -227,7 +227,7 @@ def psi_difference(learner, new_state, hparams, ref, ref_inputs, obs_sample):
 
 def bench_dof(dof: int, iterations: int, repeats: int, psi_states: int, kinematics: str,
               numpy_threads: int, seed: int = 0, light: bool = False, buckets: int | None = None,
-              chunk_rows: int | None = None):
+              chunk_batches: int | None = None):
   import envs_mjx
   from threadpoolctl import threadpool_limits
 
@@ -242,8 +242,8 @@ def bench_dof(dof: int, iterations: int, repeats: int, psi_states: int, kinemati
   options = dict(preset.learner)
   if buckets is not None:
     options["buckets"] = buckets
-  if chunk_rows is not None:
-    options["chunk_rows"] = chunk_rows
+  if chunk_batches is not None:
+    options["chunk_batches"] = chunk_batches
   learner = kdpp(env.spec, **options)
   hp = preset.hparams.as_arrays()
   loop = make_loop(env, learner, cfg)
@@ -404,8 +404,8 @@ def main(argv=None):
                  "(for large n)")
   p.add_argument("--buckets", type=int, help="KernelConfig.buckets for the run (default: the preset's; 256 "
                  "puts a 5-DOF run's few hundred entries in a 256- or 1024-slot bucket instead of C = 1024)")
-  p.add_argument("--chunk-rows", type=int, help="KernelConfig.chunk_rows for the run (default: the preset's, None: "
-                 "1024 rows per chunk on the CPU; 0: one iteration's batch per chunk)")
+  p.add_argument("--chunk-batches", type=int, help="KernelConfig.chunk_batches for the run (default: the preset's, "
+                 "None: two batches per chunk on the CPU)")
   p.add_argument("--json", help="write the rows here")
   args = p.parse_args(argv)
   from dpp_jax.results import device_name
@@ -419,7 +419,7 @@ def main(argv=None):
   lines = [header, "|" + "---|" * (header.count("|") - 1)]
   for dof in [int(d) for d in args.dofs.split(",") if d]:
     r = bench_dof(dof, args.iterations, args.repeats, args.psi_states, args.kinematics,
-                  args.numpy_threads, args.seed, args.light, args.buckets, args.chunk_rows)
+                  args.numpy_threads, args.seed, args.light, args.buckets, args.chunk_batches)
     rows.append(r)
     lines.append(f"| {dof} | {r['reused_samples']} | {r['dictionary_lib']} / {r['dictionary_numpy']} | "
                  f"{r['library_fit_s']:.4f} | {r['numpy_fit_s']:.3f} | {r['ratio']:.1f} | {r['max_rel_diff']:.2e} | "

@@ -133,9 +133,9 @@ def test_a_different_static_config_or_algorithm_is_refused_naming_the_field(save
 
 V0 = os.path.join(TESTS, "data", "checkpoint_v0")
 V0_CFG = TrainConfig(iterations=4, rollouts=2, steps=8)
-# chunk_rows=0: the sums over the samples in one batch per chunk, the order of the code that
+# chunk_batches=1: the sums over the samples in one batch per chunk, the order of the code that
 # wrote the checkpoint, so that the run from the start differs from it by float rounding only.
-V0_LEARNER = kdpp(ENV.spec, capacity=16, chunk_rows=0)
+V0_LEARNER = kdpp(ENV.spec, capacity=16, chunk_batches=1)
 V0_TRAINER = make_trainer(ENV, V0_LEARNER, V0_CFG)
 
 

@@ -104,13 +104,14 @@ def test_column_block_is_a_divisor_of_the_capacity_or_the_capacity(capacity, set
   assert column_block(ks) == width
 
 
-@pytest.mark.parametrize("batch,setting,chunk", [(500, 2048, 2000), (500, 0, 500), (500, 400, 500), (500, 25000, 25000),
-                                                 (500, None, 1000), (60, None, 1020), (60, 130, 120)])
+@pytest.mark.parametrize("batch,setting,chunk", [(500, 2, 1000), (500, 0, 500), (500, 1, 500), (500, 50, 25000),
+                                                 (500, None, 1000), (60, None, 120), (8, 3, 24)])
 def test_sample_chunk_is_whole_batches(batch, setting, chunk):
   from dpp_jax.learners.kernel import kernel_spec, sample_chunk
 
-  ks = kernel_spec(LineWorld().spec, kdpp(LineWorld().spec, capacity=40, chunk_rows=setting).config, "dpp", "one_shot")
-  assert sample_chunk(ks, batch) == chunk  # None: 1024 on the CPU, where the tests run
+  ks = kernel_spec(LineWorld().spec, kdpp(LineWorld().spec, capacity=40, chunk_batches=setting).config, "dpp",
+                   "one_shot")
+  assert sample_chunk(ks, batch) == chunk  # None: 2 on the CPU, where the tests run
 
 
 @pytest.mark.parametrize("learner_name", ["kdpp", "klspi"])
@@ -125,12 +126,12 @@ def test_chunks_of_several_batches_equal_one_batch_per_chunk(x64, learner_name):
   cfg = TrainConfig(iterations=6, rollouts=3, steps=20)  # batches of 60, buffer of 360
   hp = HParams(eta=1.0, eta_explore=1.0, gamma=0.9, sigma=0.1, tol=0.05).as_arrays()
   make = getattr(learners, learner_name)
-  out = {rows: jax.jit(make_train(env, make(env.spec, capacity=48, gram_window=3, chunk_rows=rows), cfg))(
-    jax.random.PRNGKey(2), hp) for rows in (0, 120, 240, 360)}
-  (s0, m0) = out[0]
+  out = {g: jax.jit(make_train(env, make(env.spec, capacity=48, gram_window=3, chunk_batches=g), cfg))(
+    jax.random.PRNGKey(2), hp) for g in (1, 2, 4, 6)}
+  (s0, m0) = out[1]
   assert int(m0["dictionary_size"][-1]) > int(m0["dictionary_size"][0])
-  for rows in (120, 240, 360):
-    s, m = out[rows]
+  for g in (2, 4, 6):
+    s, m = out[g]
     np.testing.assert_array_equal(m["dictionary_size"], m0["dictionary_size"])
     np.testing.assert_allclose(s.learner_state.gram, s0.learner_state.gram, rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(s.learner_state.alpha, s0.learner_state.alpha, rtol=1e-6, atol=1e-6)
@@ -138,8 +139,9 @@ def test_chunks_of_several_batches_equal_one_batch_per_chunk(x64, learner_name):
 
 
 def test_checkpoints_do_not_compare_the_execution_fields():
-  """column_block, gram_window and chunk_rows change how a fit is computed, not its state:
-  a run resumes under other values, and a checkpoint saved before chunk_rows existed resumes."""
+  """column_block, gram_window and chunk_batches change how a fit is computed, not its
+  state: a run resumes under other values, and a checkpoint saved before chunk_batches
+  existed resumes."""
   from dpp_jax import checkpoint as ck
 
   env = LineWorld()
@@ -149,10 +151,10 @@ def test_checkpoints_do_not_compare_the_execution_fields():
   def meta(**kw):
     return ck.run_meta(env, kdpp(env.spec, capacity=64, **kw), config, hp, seeds=[0])
 
-  assert ck.meta_differences(meta(column_block=0, gram_window=64, chunk_rows=0),
-                             meta(column_block=8, gram_window=32, chunk_rows=4096)) == []
+  assert ck.meta_differences(meta(column_block=0, gram_window=64, chunk_batches=1),
+                             meta(column_block=8, gram_window=32, chunk_batches=4)) == []
   older = meta()
-  older["learner_config"] = {k: v for k, v in older["learner_config"].items() if k != "chunk_rows"}
+  older["learner_config"] = {k: v for k, v in older["learner_config"].items() if k != "chunk_batches"}
   assert ck.meta_differences(older, meta()) == []
   assert ck.meta_differences(meta(), meta(prior="zero")) != []
 
@@ -190,7 +192,7 @@ def test_blocked_fit_skips_the_empty_blocks_and_matches_one_block():
   assert np.all(rows[:, size:] == 0) and np.any(rows[:, size - 1] > 0)
 
 
-@pytest.mark.parametrize("field,value", [("column_block", -1), ("column_block", 1.5), ("chunk_rows", -1),
+@pytest.mark.parametrize("field,value", [("column_block", -1), ("column_block", 1.5), ("chunk_batches", -1),
                                          ("ridge_centre", "prev"), ("regularizer", "sigma"), ("prior", "max"),
                                          ("ridge", "full"), ("gram", "none"), ("min_pivot_ratio", -0.1),
                                          ("min_pivot_ratio", 1.0), ("min_pivot_ratio", "1e-6")])

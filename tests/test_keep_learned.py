@@ -16,9 +16,9 @@ from dpp_jax.train import TrainConfig, make_trainer, rollout
 from toy_env import LineWorld
 
 ENV = LineWorld()
-# chunk_rows=0 (one batch per chunk): the stopped and the free run are two programs, and XLA
+# chunk_batches=1 (one batch per chunk): the stopped and the free run are two programs, and XLA
 # fuses larger chunks' sums differently in each (last-bit differences); per batch they are equal.
-LEARNER = kdpp(ENV.spec, capacity=64, prior="zero", chunk_rows=0)
+LEARNER = kdpp(ENV.spec, capacity=64, prior="zero", chunk_batches=1)
 # η ≠ η_explore on purpose; seeds 0–3 succeed early on this toy and keep learning after.
 HP = HParams(eta=1.0, eta_explore=2.0, gamma=0.9, sigma=0.1, tol=0.05)
 CFG = TrainConfig(iterations=10, rollouts=3, steps=30)

@@ -100,7 +100,7 @@ Target = Literal["dpp", "greedy"]
 Update = Literal["one_shot", "iterative"]
 TARGETS = ("dpp", "greedy")
 CPU_COLUMN_BLOCK = 128  # KernelConfig.column_block=None on the CPU backend (docs/benchmarks.md)
-CPU_CHUNK_ROWS = 1024  # KernelConfig.chunk_rows=None on the CPU backend (docs/benchmarks.md)
+CPU_CHUNK_BATCHES = 2  # KernelConfig.chunk_batches=None on the CPU backend (docs/benchmarks.md)
 BUCKET_GROWTH = 4  # capacity buckets b, 4b, 16b, …: each is one more copy of the iteration to compile
 UPDATES = ("one_shot", "iterative")
 
@@ -152,15 +152,16 @@ class KernelConfig:
       CPU; 100 runs on one H100 1.2× slower at n = 5 and 1.9× at n = 40 with the blocks,
       where one wide product beats a loop of narrow ones). Not in the thesis: a cost
       choice, exact up to float rounding (tests/test_kdpp.py).
-    chunk_rows: the sums over the reused samples (`accumulate`, and the Gram's new
-      columns) run in chunks of whole iterations' batches, as many as fit in this many
-      rows (`sample_chunk`; 0, or fewer rows than one batch: one batch per chunk).
+    chunk_batches: the sums over the reused samples (`accumulate`, and the Gram's new
+      columns) run in chunks of this many iterations' batches (`sample_chunk`; 0 or 1:
+      one batch per chunk), the buffer padded with zero-weight rows to a multiple.
       Fewer, larger chunks give XLA larger products and fewer loop steps; each chunk's
       [rows, C] features are temporaries, which under `vmap` on a GPU multiply by the
-      batch of runs. None (default): 1024 on the CPU (two batches of 500: fits 10–20 %
-      faster at 5 and 10 DOF than one batch, and than 2000 rows, whose [rows, C] chunk no
-      longer stays in cache; docs/benchmarks.md), one batch on a GPU or TPU. Exact up to
-      float rounding (the order of the sums).
+      batch of runs, and a chunk past the filled rows computes on padding. None
+      (default): 2 on the CPU (chunks of 1000 rows at 5 and 10 DOF: fits 10–20 % faster
+      than one batch and than 2000 rows, whose [rows, C] chunk no longer stays in cache;
+      docs/benchmarks.md), 1 on a GPU or TPU. Exact up to float rounding (the order of
+      the sums).
     regularizer: the scale λ of the ridge term. ``"sigma2_n"``: λ = σ²·N, Alg. 4 line 13
       and the 1/N-normalised loss of eq. 3.22. ``"sigma2"``: λ = σ², as eqs. 3.23 and
       5.1–5.3 print it ([K + σ²I]⁻¹). The thesis writes both; with σ = 0.1 and N = 25 000
@@ -207,7 +208,7 @@ class KernelConfig:
   gram: Literal["incremental", "full"] = "incremental"
   gram_window: int = 32
   column_block: int | None = None
-  chunk_rows: int | None = None
+  chunk_batches: int | None = None
   prior: Literal["zero", "mean", "min"] = "mean"
   regularizer: Literal["sigma2_n", "sigma2"] = "sigma2_n"
   ridge_centre: Literal["zero", "previous"] = "zero"
@@ -229,8 +230,8 @@ class KernelConfig:
     check_positive_int("gram_window", self.gram_window)
     if self.column_block is not None:
       check_positive_int("column_block", self.column_block, minimum=0)
-    if self.chunk_rows is not None:
-      check_positive_int("chunk_rows", self.chunk_rows, minimum=0)
+    if self.chunk_batches is not None:
+      check_positive_int("chunk_batches", self.chunk_batches, minimum=0)
     if self.ridge not in ("feature", "sor"):
       raise ValueError(f"ridge must be 'feature' or 'sor', got {self.ridge!r}")
     if self.regularizer not in ("sigma2_n", "sigma2"):
@@ -398,15 +399,15 @@ def column_block(ks: KernelSpec) -> int:
 
 
 def sample_chunk(ks: KernelSpec, batch: int) -> int:
-  """The static rows per step of the sums over the reused samples
-  (`KernelConfig.chunk_rows`; None: `CPU_CHUNK_ROWS` on the CPU backend, one batch
-  elsewhere): g·batch for the largest g ≥ 1 with g·batch ≤ the setting. It depends on
-  the batch alone, not on the buffer's length (the run's T), so a run continued to more
-  iterations sums its samples in the same chunks as one run of that length."""
-  setting = ks.config.chunk_rows
+  """The static rows per step of the sums over the reused samples: g·batch for
+  g = `KernelConfig.chunk_batches` (None: `CPU_CHUNK_BATCHES` on the CPU backend, 1
+  elsewhere; 0 counts as 1). It depends on the batch alone, not on the buffer's length
+  (the run's T), so a run continued to more iterations sums its samples in the same
+  chunks as one run of that length."""
+  setting = ks.config.chunk_batches
   if setting is None:
-    setting = CPU_CHUNK_ROWS if jax.default_backend() == "cpu" else 0
-  return max(1, setting // batch) * batch
+    setting = CPU_CHUNK_BATCHES if jax.default_backend() == "cpu" else 1
+  return max(1, setting) * batch
 
 
 def chunked_rows(buffer: Buffer, mask, chunk: int):
