@@ -89,7 +89,7 @@ for s in "$@"; do
     cap) stage cap 170 python3 scripts/cap_study.py --no-policies --out /tmp/res/cap ;;
     # issue 15, item 4: the cap under the `thesis` reading (lambda = sigma^2) on 10 fresh seeds per variant
     cap_thesis) stage cap_thesis 300 python3 scripts/cap_study.py --no-policies --preset thesis --reps "${CAP_REPS:-10}" \
-                  --seed-offset "${CAP_OFFSET:-100}" --tsne-points 0 --out /tmp/res/cap_thesis ;;
+                  --seed-offset "${CAP_OFFSET:-100}" --tsne-points 0 --out /tmp/res/cap_thesis${CAP_TAG:-} ${CAP_EXTRA:-} ;;
     cap_tuned) stage cap_tuned 170 python3 scripts/cap_study.py --no-policies --preset default --eta 10 \
                  --eta-explore 10 --state-bandwidth 2 --reps "${CAP_REPS:-5}" --out /tmp/res/cap_tuned ;;
     deep_bench) stage deep_bench 300 python3 scripts/deep_dpp_study.py bench --dof 40 --batch 1,100 --iterations 2 \
@@ -109,7 +109,8 @@ for s in "$@"; do
                       --json /tmp/res/reading_screen.jsonl ;;
     # The state kernel's width with TOL (docs/results.md, "The state kernel's width"): choosing seeds
     # 0–9, the thesis reading at 10 DOF with absolute angles; RHO_OFFSET=100 repeats the chosen row fresh.
-    reading_rho_s) stage reading_rho_s 560 python3 scripts/reading_study.py --algos kdpp --dofs "${RHO_DOFS:-10}" \
+    # RHO_TAG names the log of one row, so several rows can run in one call (the rows append to one .jsonl).
+    reading_rho_s) stage reading_rho_s${RHO_TAG:-} 560 python3 scripts/reading_study.py --algos kdpp --dofs "${RHO_DOFS:-10}" \
                      --angles "${RHO_ANGLES:-absolute}" --regularizer sigma2 --prior zero --action-bandwidth "${RHO_A:-11.43}" \
                      --state-bandwidth "${RHO_S:-0.5,0.7,1}" --tol "${RHO_TOL:-0.025,0.1}" --capacity 4096 \
                      --seeds "${RHO_SEEDS:-10}" --seed-offset "${RHO_OFFSET:-0}" --json /tmp/res/reading_rho_s.jsonl \
