@@ -64,7 +64,10 @@ for s in "$@"; do
                     --kinematics analytic --column-block 0,128 --pref-capacity "" --json /tmp/res/bench_column_block.json ;;
     # issue 19, item 1: the roofline table on the card (FLOPs and bytes per operation against measured ceilings).
     roofline) stage roofline${ROOF_TAG:-} 300 python3 scripts/roofline.py --dofs "${ROOF_DOFS:-5,20,40}" \
-                --capacity "${ROOF_C:-1024,4096}" --json /tmp/res/roofline_gpu${ROOF_TAG:-}.json ;;
+                --capacity "${ROOF_C:-1024,4096}" --json /tmp/res/roofline_gpu${ROOF_TAG:-}.json ${ROOF_EXTRA:-} ;;
+    # issue 19, item 2: KLSPI's cross term at bf16x3 and TF32 (KernelConfig.cross_precision), error and speed.
+    cross_precision) stage cross_precision 240 python3 scripts/roofline.py --dofs "${ROOF_DOFS:-20,40}" --capacity 4096 \
+                       --cross-precisions high,default --json /tmp/res/cross_precision.json ;;
     bench40) stage bench40 100 python3 scripts/bench.py --dofs 40 --batch 1 --kinematics analytic \
                --pref-states 50000 --pref-capacity 1024,4096 --json /tmp/res/bench_gpu_40.json ;;
     # issue 19, item 4: Fig. 5.2 complete; each cell's 100 runs split into calls that fit the card
