@@ -67,7 +67,8 @@ _ADDED_META_FIELDS = {
   "hparams.learning_rate": HParams._field_defaults["learning_rate"],  # one per run in a sweep
 }
 _ADDED_LEARNER_FIELDS = {  # learner_config.type -> {field: value before it existed}
-  "KernelConfig": {"regularizer": "sigma2_n", "ridge_centre": "zero", "min_pivot_ratio": 0.0},
+  "KernelConfig": {"regularizer": "sigma2_n", "ridge_centre": "zero", "min_pivot_ratio": 0.0,
+                   "cross_precision": "highest"},
   "LUDPPConfig": {"solver": "primal", "block": 2048},
 }
 # Fields that change how a fit is computed, not what it computes (the state's shapes are the
@@ -75,9 +76,9 @@ _ADDED_LEARNER_FIELDS = {  # learner_config.type -> {field: value before it exis
 # to float rounding (KernelConfig.buckets runs the same fit at a smaller capacity,
 # KernelConfig.column_block computes its kernel rows in blocks of slots, gram_window
 # gathers the Gram's new columns in windows of another width, chunk_batches sums the samples
-# in chunks of another size).
+# in chunks of another size, successor_rows reuses a next row's kernel rows).
 _EXECUTION_FIELDS = frozenset({"learner_config.buckets", "learner_config.column_block", "learner_config.gram_window",
-                               "learner_config.chunk_batches"})
+                               "learner_config.chunk_batches", "learner_config.successor_rows"})
 _VALID_PATH = "state.buffer.valid"  # Buffer.valid, the quarantine mask (dpp_jax.buffer)
 _ADDED_METRICS = {  # metric -> its value in the iterations saved before it existed
   "quarantined": 0,  # dpp_jax.buffer's quarantine: no sample was left out then

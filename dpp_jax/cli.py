@@ -136,7 +136,7 @@ def help_epilog() -> str:
   from dpp_jax.presets import ENV_PRESETS
 
   families = {
-    "kernel dictionary (--capacity, --buckets, --column-block, --chunk-batches, --ridge, --prior, --regularizer, --ridge-centre)": learner_registry.KERNEL_ALGOS,
+    "kernel dictionary (--capacity, --buckets, --column-block, --chunk-batches, --cross-precision, --ridge, --prior, --regularizer, --ridge-centre)": learner_registry.KERNEL_ALGOS,
     "RBF grid (--rbf-per-dim, --solver; ludpp/lulspi: --nearest, --active-capacity)": learner_registry.GRID_ALGOS,
     "neural (--learning-rate)": tuple(a for a in learner_registry.LEARNERS
                                       if a not in learner_registry.KERNEL_ALGOS + learner_registry.GRID_ALGOS),
@@ -181,6 +181,8 @@ def _add_kernel_flags(p: argparse.ArgumentParser) -> None:
                  "the filled ones only (default: 128 on the CPU, one block on a GPU; 0: one block)")
   p.add_argument("--chunk-batches", type=int, help="kernel learners: sum the reused samples in chunks of this many "
                  "iterations' batches (default: 2 on the CPU, 1 on a GPU)")
+  p.add_argument("--cross-precision", choices=["highest", "high", "default"],
+                 help="KLSPI: precision of LSTD-Q's cross term (default highest; high = bf16x3, default = TF32 on a GPU)")
   p.add_argument("--ridge", choices=["feature", "sor"], help="KDPP ridge form")
   p.add_argument("--prior", choices=["zero", "mean", "min"], help="kernel learners: the value of Ψ away from data")
   p.add_argument("--regularizer", choices=["sigma2_n", "sigma2"],
@@ -252,7 +254,8 @@ def build_env(args):
 
 
 # The kernel learners' static options that flags of the same names (dashed) override.
-KERNEL_OPTIONS = ("capacity", "buckets", "column_block", "chunk_batches", "ridge", "prior", "regularizer", "ridge_centre")
+KERNEL_OPTIONS = ("capacity", "buckets", "column_block", "chunk_batches", "cross_precision", "ridge", "prior",
+                  "regularizer", "ridge_centre")
 
 
 def learner_options(args, env, preset, train_cfg) -> dict:

@@ -435,6 +435,7 @@ def group(n, c, n_samples, args, rows_out, ceil):
 
       t_cross, cs, _ = timed(cross, jnp.zeros((c, c)), k_a, ks_t, f_t, phi, repeats=args.repeats)
       add(name, n_samples, f"cross term Φᵀ Φ'_π (per chunk ×{chunks})", model_cross(s) * chunks, t_cross * chunks, cs)
+      precision_rows(add, name, ks, s, chunks, n_samples, args, state, buffer, b, hp, k_a, ks_t, f_t, phi, rho_s)
 
     rows_w = fit_rows(b, n_samples, t_rows + t_values + t_cross, args.max_seconds)
     sec, cs, sums = timed(lambda gr, ka, buf, h, ks=ks: kernel.accumulate(ks, gr, ka, buf, b, h), grown, k_a,
@@ -458,6 +459,36 @@ def group(n, c, n_samples, args, rows_out, ceil):
     add(name, (rows_w, rows_w < n_samples), f"fit (one whole iteration; solve {plural(attempts, 'attempt')})",
         model_fit(s, ks.target, ks.lstd, rows_w, attempts), sec, cs,
         note=dict(fit_nan=bool(metrics["nan"]), fit_jitter=float(metrics["solve_jitter"])))
+
+
+def precision_rows(add, name, ks, s, chunks, n_samples, args, state, buffer, b, hp, k_a, ks_t, f_t, phi, rho_s):
+  """`KernelConfig.cross_precision`: the cross term of one chunk at each precision of
+  --cross-precisions, its largest error against the float64 product of the same float32
+  inputs (relative to its largest entry), and one whole fit with it, whose Q on 1000 buffer
+  states is compared with the fit at "highest" (largest |ΔQ| / largest |Q|)."""
+  if not args.cross_precisions:
+    return
+  greedy_next = ks_t * k_a[:, jnp.argmax(f_t, axis=1)].T
+  ref = np.asarray(phi, np.float64).T @ np.asarray(greedy_next, np.float64)
+  scale = np.max(np.abs(ref))
+  rows_w = n_samples  # the whole N: these rows are for the GPU, where a fit takes milliseconds
+  probe = buffer.data.obs[:: max(1, n_samples // 1000)][:1000]
+  q = {}
+  for p in ["highest", *[v for v in args.cross_precisions.split(",") if v and v != "highest"]]:
+    prec = kernel.CROSS_PRECISIONS[p]
+    product = lambda x, y, prec=prec: jnp.matmul(x.T, y, precision=prec)  # noqa: E731
+    sec, cs, out = timed(product, phi, greedy_next, repeats=args.repeats)
+    err = float(np.max(np.abs(np.asarray(out, np.float64) - ref)) / scale)
+    add(name, n_samples, f"cross term at '{p}': max error {err:.1e} of its largest entry (per chunk ×{chunks})",
+        model_cross(s) * chunks, sec * chunks, cs, note=dict(cross_precision=p, cross_max_rel_err=err))
+    ks_p = dataclasses.replace(ks, config=dataclasses.replace(ks.config, cross_precision=p))
+    sec, cs, (new_state, metrics) = timed(lambda st, buf, bt, h, ks=ks_p: kernel.fit(ks, st, buf, bt, h), state,
+                                          buffer, newest(buffer, rows_w, b), hp, repeats=args.repeats)
+    q[p] = np.asarray(kernel.all_preferences(ks_p, new_state, probe, rho_s), np.float64)
+    gap = float(np.max(np.abs(q[p] - q["highest"])) / max(np.max(np.abs(q["highest"])), 1e-30))
+    add(name, n_samples, f"fit, cross term at '{p}': Q differs from 'highest' by {gap:.1e} (max, relative)",
+        model_fit(s, ks.target, ks.lstd, rows_w, jitter_attempts(metrics["solve_jitter"])), sec, cs,
+        note=dict(cross_precision=p, q_rel_gap=gap, fit_nan=bool(metrics["nan"])))
 
 
 def jitter_attempts(jitter) -> int:
@@ -498,6 +529,9 @@ def main(argv=None):
                       "the reused samples is estimated (from the per-chunk rows) to take at most this long; "
                       "a smaller N than the thesis's is marked * (default 2)")
   p.add_argument("--repeats", type=int, default=3)
+  p.add_argument("--cross-precisions", default="",
+                 help="KLSPI's cross term and fit also at these KernelConfig.cross_precision values, with their "
+                      "error (comma list of highest, high, default; e.g. high,default on a GPU; empty: none)")
   p.add_argument("--json", help="write the rows and ceilings here")
   args = p.parse_args(argv)
   device = device_name()

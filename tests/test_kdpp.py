@@ -195,7 +195,8 @@ def test_blocked_fit_skips_the_empty_blocks_and_matches_one_block():
 @pytest.mark.parametrize("field,value", [("column_block", -1), ("column_block", 1.5), ("chunk_batches", -1),
                                          ("ridge_centre", "prev"), ("regularizer", "sigma"), ("prior", "max"),
                                          ("ridge", "full"), ("gram", "none"), ("min_pivot_ratio", -0.1),
-                                         ("min_pivot_ratio", 1.0), ("min_pivot_ratio", "1e-6")])
+                                         ("min_pivot_ratio", 1.0), ("min_pivot_ratio", "1e-6"),
+                                         ("successor_rows", 1), ("cross_precision", "tf32")])
 def test_unknown_kernel_options_are_refused_naming_the_field(field, value):
   from dpp_jax.learners.kernel import KernelConfig
 
@@ -221,3 +222,107 @@ def test_min_pivot_ratio_reaches_the_fits_solve():
     _, metrics = learner.fit(learner.init(jax.random.PRNGKey(0), hp), buffer, batch, hp)
     jitter[floor] = float(metrics["solve_jitter"])
   assert jitter[0.0] == 0.0 and jitter[0.99] == pytest.approx(JITTER_LEVELS[-1])
+
+
+def _chained_transitions(rng, rollouts, steps, broken=()):
+  """Rollouts stored step by step (next_obs[t] = obs[t + 1] within a rollout), with the
+  chain broken after the rows in `broken`."""
+  obs = rng.uniform(-1, 1, size=(rollouts, steps + 1, 1))
+  o, n = obs[:, :-1].reshape(-1, 1).copy(), obs[:, 1:].reshape(-1, 1).copy()
+  for r in broken:
+    n[r] = rng.uniform(-1, 1, size=1)
+  return Transitions(obs=jnp.asarray(o), action=jnp.asarray(rng.integers(0, 3, size=o.shape[0]), jnp.int32),
+                     reward=jnp.asarray(rng.uniform(-1, 0, size=o.shape[0])), next_obs=jnp.asarray(n))
+
+
+def test_next_state_rows_reuse_the_next_row_exactly_where_it_is_the_next_state(x64):
+  """Given marker rows for k_s and f at s_n, `next_state_rows` returns the next row's
+  markers where s'_n is that row's state and the computed kernel rows elsewhere; with more
+  unchained rows than a gather holds, every row is computed."""
+  from dpp_jax.learners import kernel
+
+  env = LineWorld()
+  learner = kdpp(env.spec, capacity=16, successor_rows=True)
+  ks = kernel.kernel_spec(env.spec, learner.config, "dpp", "one_shot")
+  hp = HParams(tol=0.01).as_arrays()
+  rng = np.random.default_rng(3)
+  state = learner.init(jax.random.PRNGKey(0), hp)
+  state, _ = learner.fit(state, buffer_add(buffer_init(40, 1), _chained_transitions(rng, 4, 10)),
+                         _chained_transitions(rng, 4, 10), hp)
+  rho_s, _ = kernel.bandwidths(ks, hp)
+  for broken, gathered in (((), True), ((3, 17), True), ((3, 17, 25), False)):
+    rows = _chained_transitions(rng, 8, 10, broken)  # 80 rows, 8 rollout ends: a gather of 10
+    k_mark = jnp.arange(80.0)[:, None] * jnp.ones((1, 16))
+    f_mark = -jnp.arange(80.0)[:, None] * jnp.ones((1, env.spec.num_actions))
+    k_t, f_t = jax.jit(lambda r: kernel.next_state_rows(ks, state, r, k_mark, f_mark, rho_s))(rows)
+    k_ref = kernel.filled_state_kernel(ks, state.dictionary, rows.next_obs, rho_s)
+    f_ref = kernel.filled_values(ks, state, k_ref)
+    chained = np.r_[np.all(np.asarray(rows.next_obs[:-1]) == np.asarray(rows.obs[1:]), axis=1), False]
+    assert 80 - chained.sum() == 8 + len(broken)
+    for r in range(80):
+      if gathered and chained[r]:
+        np.testing.assert_array_equal(k_t[r], k_mark[r + 1])
+        np.testing.assert_array_equal(f_t[r], f_mark[r + 1])
+      else:
+        np.testing.assert_allclose(k_t[r], k_ref[r], rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(f_t[r], f_ref[r], rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("learner_name", ["kdpp", "klspi"])
+def test_successor_rows_give_the_same_run(x64, learner_name):
+  """A run with the next states' kernel rows reused equals one that computes them all, to
+  float64 rounding, for the regression and LSTD-Q (whose Φ'_π reads them too); and so do
+  two vmapped runs, one of whose buffers holds its samples in shuffled order (no chain)."""
+  from dpp_jax import learners
+
+  env = LineWorld()
+  cfg = TrainConfig(iterations=5, rollouts=3, steps=20)
+  hp = HParams(eta=1.0, eta_explore=1.0, gamma=0.9, sigma=0.1, tol=0.05).as_arrays()
+  make = getattr(learners, learner_name)
+  out = {s: jax.jit(make_train(env, make(env.spec, capacity=48, successor_rows=s), cfg))(jax.random.PRNGKey(4), hp)
+         for s in (False, True)}
+  (s0, m0), (s1, m1) = out[False], out[True]
+  np.testing.assert_array_equal(m1["dictionary_size"], m0["dictionary_size"])
+  np.testing.assert_allclose(s1.learner_state.alpha, s0.learner_state.alpha, rtol=1e-7, atol=1e-7)
+  np.testing.assert_allclose(m1["test_reward"], m0["test_reward"], rtol=1e-9)
+  np.testing.assert_allclose(m1["bellman_error"], m0["bellman_error"], rtol=1e-7)
+
+  # one fit, vmapped over a chained buffer and a shuffled one
+  learner = {s: make(env.spec, capacity=48, successor_rows=s) for s in (False, True)}
+  buffer, state = s0.buffer, s0.learner_state
+  order = np.random.default_rng(0).permutation(int(buffer.size))
+  shuffled = buffer._replace(data=jax.tree.map(lambda x: x.at[: order.size].set(x[order]), buffer.data))
+  batch = Transitions(*(x[int(buffer.size) - 60: int(buffer.size)] for x in buffer.data))
+  both = jax.tree.map(lambda a, b: jnp.stack([a, b]), buffer, shuffled)
+  fits = {s: jax.jit(jax.vmap(learner[s].fit, in_axes=(None, 0, None, None)))(state, both, batch, hp)
+          for s in (False, True)}
+  np.testing.assert_allclose(fits[True][0].alpha, fits[False][0].alpha, rtol=1e-7, atol=1e-7)
+
+
+@pytest.mark.parametrize("setting,precision", [("high", "HIGH"), ("default", "DEFAULT")])
+def test_cross_precision_sets_the_cross_terms_product_and_no_other(setting, precision):
+  """KLSPI's fit lowers the cross term ΦᵀΦ'_π at `cross_precision` and every other product
+  as at "highest": against the "highest" program, some HIGHEST dots (the cross term's
+  blocks) move to the setting's precision, and nothing else changes."""
+  import collections
+  import re
+
+  from dpp_jax.learners import klspi
+
+  env = LineWorld()
+  hp = HParams(tol=0.1).as_arrays()
+  batch = _chained_transitions(np.random.default_rng(1), 2, 10)
+  buffer = buffer_add(buffer_init(40, 1), batch)
+
+  def dot_precisions(cross_precision):
+    learner = klspi(env.spec, capacity=16, cross_precision=cross_precision, column_block=0)
+    hlo = jax.jit(learner.fit).lower(learner.init(jax.random.PRNGKey(0), hp), buffer, batch, hp).as_text()
+    dots = [line for line in hlo.splitlines() if "stablehlo.dot_general" in line]
+    return collections.Counter((m.group(1) if (m := re.search(r"precision = \[(\w+),", d)) else "DEFAULT")
+                               for d in dots)
+
+  base, other = dot_precisions("highest"), dot_precisions(setting)
+  moved = base["HIGHEST"] - other["HIGHEST"]
+  assert moved >= 1
+  assert other[precision] - base[precision] == moved
+  assert sum(other.values()) == sum(base.values())

@@ -89,6 +89,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dpp_jax import kernels, operators
+from dpp_jax.batching import uniform_cond
 from dpp_jax.buffer import Buffer, Transitions, buffer_valid_mask, masked_mean, newest_rows, valid_mean
 from dpp_jax.dictionary import KernelDictionary, dictionary_center, dictionary_init, dictionary_insert
 from dpp_jax.env import EnvSpec
@@ -101,6 +102,7 @@ Update = Literal["one_shot", "iterative"]
 TARGETS = ("dpp", "greedy")
 CPU_COLUMN_BLOCK = 128  # KernelConfig.column_block=None on the CPU backend (docs/benchmarks.md)
 CPU_CHUNK_BATCHES = 2  # KernelConfig.chunk_batches=None on the CPU backend (docs/benchmarks.md)
+SUCCESSOR_GATHER = 8  # successor_rows: at most 1/8 of a chunk's next states are computed by a gather
 BUCKET_GROWTH = 4  # capacity buckets b, 4b, 16b, …: each is one more copy of the iteration to compile
 UPDATES = ("one_shot", "iterative")
 
@@ -162,6 +164,24 @@ class KernelConfig:
       than one batch and than 2000 rows, whose [rows, C] chunk no longer stays in cache;
       docs/benchmarks.md), 1 on a GPU or TPU. Exact up to float rounding (the order of
       the sums).
+    successor_rows: a rollout's steps are stored in order, so the next state s'_n of a
+      sample is the state s_{n+1} of the next row for all but a rollout's last step.
+      True: the kernel rows and preferences at s'_n are those of the next row where its
+      state equals s'_n bit for bit (`next_state_rows`), and only the others are computed,
+      gathered (at most 1/`SUCCESSOR_GATHER` of a chunk's rows; all of them otherwise,
+      for the whole batch under `vmap`, `batching.uniform_cond`); samples in any other
+      order are computed as they are. Nearly halves the sums' kernel evaluations (5 DOF,
+      iteration 50: accumulate 129 → … ms on this project's CPU, docs/benchmarks.md).
+      None (default): on for the CPU, off on a GPU or TPU, where the gather and the
+      branch cost more than the products they save in a batch of runs. Exact up to float
+      rounding (a row of a product may round differently from the same row in another).
+    cross_precision: the precision of LSTD-Q's cross term ΦᵀΦ'_π (KLSPI), the one
+      O(N·C²) product recomputed every iteration: ``"highest"`` (default; float32, or
+      float64 under x64), ``"high"`` (on a GPU three bf16 passes, bf16×3) or
+      ``"default"`` (one TF32 pass on a GPU). On the CPU all three are float32. The other
+      products stay at the highest precision: the Gram enters every solve, whose systems
+      are nearly singular (docs/results.md: float32 rounding alone made KDPP diverge on
+      the GPU). docs/benchmarks.md measures the cross term's error and speed per precision.
     regularizer: the scale λ of the ridge term. ``"sigma2_n"``: λ = σ²·N, Alg. 4 line 13
       and the 1/N-normalised loss of eq. 3.22. ``"sigma2"``: λ = σ², as eqs. 3.23 and
       5.1–5.3 print it ([K + σ²I]⁻¹). The thesis writes both; with σ = 0.1 and N = 25 000
@@ -209,6 +229,8 @@ class KernelConfig:
   gram_window: int = 32
   column_block: int | None = None
   chunk_batches: int | None = None
+  successor_rows: bool | None = None
+  cross_precision: Literal["highest", "high", "default"] = "highest"
   prior: Literal["zero", "mean", "min"] = "mean"
   regularizer: Literal["sigma2_n", "sigma2"] = "sigma2_n"
   ridge_centre: Literal["zero", "previous"] = "zero"
@@ -232,6 +254,11 @@ class KernelConfig:
       check_positive_int("column_block", self.column_block, minimum=0)
     if self.chunk_batches is not None:
       check_positive_int("chunk_batches", self.chunk_batches, minimum=0)
+    if self.successor_rows is not None and not isinstance(self.successor_rows, bool):
+      raise ValueError(f"successor_rows must be True, False or None (the backend's default), "
+                       f"got {self.successor_rows!r}")
+    if self.cross_precision not in ("highest", "high", "default"):
+      raise ValueError(f"cross_precision must be 'highest', 'high' or 'default', got {self.cross_precision!r}")
     if self.ridge not in ("feature", "sor"):
       raise ValueError(f"ridge must be 'feature' or 'sor', got {self.ridge!r}")
     if self.regularizer not in ("sigma2_n", "sigma2"):
@@ -478,13 +505,14 @@ def filled_left_product(ks: KernelSpec, lhs, phi, size):
   return jax.lax.fori_loop(0, filled_blocks(ks, size), block, jnp.zeros((lhs.shape[0], ks.capacity), _dtype()))
 
 
-def filled_gram(ks: KernelSpec, a, b, size):
+def filled_gram(ks: KernelSpec, a, b, size, precision=HIGHEST):
   """[C, C] aᵀb of two [N, C] feature matrices that are 0 beyond the first `size` slots,
-  over the filled blocks × filled blocks only. aᵀ is formed once, so each block product
-  reads contiguous rows (a transposed operand is slow on XLA's CPU backend)."""
+  over the filled blocks × filled blocks only, at `precision` (a `jax.lax.Precision`). aᵀ
+  is formed once, so each block product reads contiguous rows (a transposed operand is
+  slow on XLA's CPU backend)."""
   width = column_block(ks)
   if width == ks.capacity:
-    return jnp.matmul(a.T, b, precision=HIGHEST)
+    return jnp.matmul(a.T, b, precision=precision)
   a_t, count = a.T, filled_blocks(ks, size)
 
   def row_block(i, out):
@@ -492,7 +520,7 @@ def filled_gram(ks: KernelSpec, a, b, size):
 
     def col_block(j, out):
       cols = jax.lax.dynamic_slice_in_dim(b, j * width, width, 1)  # [N, w]
-      return jax.lax.dynamic_update_slice(out, jnp.matmul(rows, cols, precision=HIGHEST), (i * width, j * width))
+      return jax.lax.dynamic_update_slice(out, jnp.matmul(rows, cols, precision=precision), (i * width, j * width))
 
     return jax.lax.fori_loop(0, count, col_block, out)
 
@@ -597,6 +625,49 @@ def window_columns(ks: KernelSpec, phi, idx, in_range, size):
   return filled_left_product(ks, sub.T, phi, size), jnp.sum(sub, axis=0)
 
 
+CROSS_PRECISIONS = {"highest": jax.lax.Precision.HIGHEST, "high": jax.lax.Precision.HIGH,
+                    "default": jax.lax.Precision.DEFAULT}
+
+
+def cross_precision(ks: KernelSpec):
+  """The `jax.lax.Precision` of LSTD-Q's cross term (`KernelConfig.cross_precision`)."""
+  return CROSS_PRECISIONS[ks.config.cross_precision]
+
+
+def successor_rows(ks: KernelSpec) -> bool:
+  """`KernelConfig.successor_rows`, with None as the backend's default (on for the CPU)."""
+  setting = ks.config.successor_rows
+  return jax.default_backend() == "cpu" if setting is None else setting
+
+
+def next_state_rows(ks: KernelSpec, grown: KernelState, rows: Transitions, k_tm1, f_tm1, rho_s):
+  """([B, C] k_s(s'_n, D_s), [B, A] f_k(s'_n, ·)) for a chunk of samples, given the same at
+  its states s_n (`k_tm1`, `f_tm1`). With `successor_rows` the rows whose next state is
+  the next row's state (equal bit for bit) are that row's, and only the others (a
+  rollout's last step) are computed, by a gather of at most B / `SUCCESSOR_GATHER` rows;
+  more than that, and the whole chunk is computed."""
+  if not successor_rows(ks):
+    k_t = filled_state_kernel(ks, grown.dictionary, rows.next_obs, rho_s)
+    return k_t, filled_values(ks, grown, k_t)
+  b = rows.obs.shape[0]
+  gather = max(1, b // SUCCESSOR_GATHER)
+  chained = jnp.concatenate([jnp.all(rows.next_obs[:-1] == rows.obs[1:], axis=1), jnp.zeros((1,), bool)])
+
+  def computed(grown, next_obs, k_tm1, f_tm1, chained, rho_s):
+    k_t = filled_state_kernel(ks, grown.dictionary, next_obs, rho_s)
+    return k_t, filled_values(ks, grown, k_t)
+
+  def gathered(grown, next_obs, k_tm1, f_tm1, chained, rho_s):
+    # The last row is never chained, so it pads the gather: repeated indices write one value.
+    idx = jnp.nonzero(~chained, size=gather, fill_value=b - 1)[0]
+    k_t = filled_state_kernel(ks, grown.dictionary, next_obs[idx], rho_s)
+    shift = lambda x: jnp.concatenate([x[1:], jnp.zeros_like(x[:1])])  # noqa: E731
+    return shift(k_tm1).at[idx].set(k_t), shift(f_tm1).at[idx].set(filled_values(ks, grown, k_t))
+
+  return uniform_cond(jnp.sum(~chained) <= gather, gathered, computed, grown, rows.next_obs, k_tm1, f_tm1, chained,
+                      rho_s)
+
+
 def accumulate_chunk(ks: KernelSpec, grown: KernelState, k_a, rows: Transitions, valid, rho_s, hp: HParams,
                      sums: _Sums, filled=None, window=None) -> _Sums:
   """The sums of steps 2–3 over one chunk of reused samples (`valid` [B] 0/1 weights;
@@ -609,9 +680,9 @@ def accumulate_chunk(ks: KernelSpec, grown: KernelState, k_a, rows: Transitions,
   dictionary = grown.dictionary
   size = dictionary.size
   ks_tm1 = filled_state_kernel(ks, dictionary, rows.obs, rho_s)
-  ks_t = filled_state_kernel(ks, dictionary, rows.next_obs, rho_s)
-  f_t = filled_values(ks, grown, ks_t)  # [B, A]
-  y = one_step_targets(ks, filled_values(ks, grown, ks_tm1), rows.action, rows.reward, f_t, hp)
+  f_tm1 = filled_values(ks, grown, ks_tm1)  # [B, A]
+  ks_t, f_t = next_state_rows(ks, grown, rows, ks_tm1, f_tm1, rho_s)
+  y = one_step_targets(ks, f_tm1, rows.action, rows.reward, f_t, hp)
   phi = ks_tm1 * k_a[:, rows.action].T  # [B, C] φ(x_n) = k_s(s_n, D_s)·k_a(a_n, D_a)
   phi_w = phi * valid[:, None]
   # Sums over samples of a vector times φ are written vᵀΦ: XLA's CPU backend compiles Φᵀv of
@@ -619,7 +690,7 @@ def accumulate_chunk(ks: KernelSpec, grown: KernelState, k_a, rows: Transitions,
   if ks.lstd:
     greedy = jnp.argmax(f_t, axis=1)  # π_k(s'_n), ties to the lowest index
     phi_next = ks_t * k_a[:, greedy].T
-    sums = sums._replace(cross=sums.cross + filled_gram(ks, phi_w, phi_next, size),
+    sums = sums._replace(cross=sums.cross + filled_gram(ks, phi_w, phi_next, size, cross_precision(ks)),
                          phi_r=sums.phi_r + jnp.matmul(rows.reward * valid, phi, precision=HIGHEST))
   else:
     sums = sums._replace(phi_y=sums.phi_y + jnp.matmul(y * valid, phi, precision=HIGHEST))
@@ -628,7 +699,11 @@ def accumulate_chunk(ks: KernelSpec, grown: KernelState, k_a, rows: Transitions,
                          phi_sum=sums.phi_sum + jnp.sum(phi_w, axis=0))
   elif window is not None:
     idx, in_range, old = window
-    cols, col_sum = window_columns(ks, phi * old[:, None], idx, in_range, size)
+    # No new entry (most late iterations): the window's columns are 0 without the product.
+    cols, col_sum = uniform_cond(jnp.all(in_range == 0), lambda *_: (jnp.zeros(sums.new_cols.shape, _dtype()), jnp.zeros(sums.new_col_sum.shape, _dtype())),
+                                 lambda phi, old, idx, in_range, size: window_columns(ks, phi * old[:, None], idx,
+                                                                                      in_range, size),
+                                 phi, old, idx, in_range, size)
     sums = sums._replace(new_cols=sums.new_cols + cols, new_col_sum=sums.new_col_sum + col_sum)
   y_valid = jnp.where(valid > 0, y, 0.0)  # statistics over valid targets only
   return sums._replace(y_sum=sums.y_sum + jnp.sum(y_valid), y_sq=sums.y_sq + jnp.sum(y_valid**2),
