@@ -22,6 +22,7 @@ available, that ``--out`` and ``--checkpoint-dir`` are writable directories, and
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import importlib
 import os
@@ -35,6 +36,7 @@ from dpp_jax.xla_flags import configure_cpu, enable_compilation_cache
 configure_cpu()
 
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from dpp_jax import checkpoint as ckpt  # noqa: E402
@@ -238,6 +240,9 @@ def build_parser() -> argparse.ArgumentParser:
                  help="persistent XLA compilation cache (default: $DPP_JAX_COMPILATION_CACHE or ~/.cache/dpp_jax/xla): "
                       "a second run of the same shapes skips compilation")
   p.add_argument("--no-compile-cache", action="store_true", help="compile every program afresh")
+  p.add_argument("--x64", action="store_true",
+                 help="run in float64 (JAX_ENABLE_X64): the kernel learners' nearly singular solves from 10 DOF "
+                      "on need it (docs/results.md, 'Float64 on the reading rows')")
   p.add_argument("--on-nan", choices=["continue", "stop"], default="continue",
                  help="when a run flags NaN/Inf: finish all runs (default) or stop at once, keeping the last good checkpoint")
   return p
@@ -355,6 +360,16 @@ def _angles_note(args) -> str | None:
           f"(docs/results.md); this run has --angles {args.angles}")
 
 
+def _precision_note(args, run: _Run) -> str | None:
+  """A note when a kernel learner runs the reacher from 10 DOF on in float32, where the
+  float64 rows of the reading study learned more (docs/results.md), else None."""
+  if (args.env != "reacher" or args.dof < 10 or run.learner.name not in learner_registry.KERNEL_ALGOS
+          or jnp.result_type(float) == jnp.float64):
+    return None
+  return ("float32: from 10 DOF on the kernel solves are nearly singular, and float64 learned more on the GPU "
+          "(10 DOF: no run diverged against 37 of 50; 20 DOF: success 45 % against 18 %); --x64 runs in float64")
+
+
 def _announce(args, run: _Run, checkpointer, resumed) -> None:
   if args.quiet:
     return
@@ -363,9 +378,9 @@ def _announce(args, run: _Run, checkpointer, resumed) -> None:
         f"(T={cfg.iterations}, I={cfg.rollouts}, J={cfg.steps}), devices: {jax.devices()}")
   if resumed is not None:
     print(f"dpp-train: resuming from iteration {resumed.step} in {checkpointer.directory}")
-  note = _angles_note(args)
-  if note:
-    print(f"dpp-train: note: {note}", file=sys.stderr)
+  for note in (_angles_note(args), _precision_note(args, run)):
+    if note:
+      print(f"dpp-train: note: {note}", file=sys.stderr)
   print("dpp-train: compiling the training program (XLA); the first progress comes after it", flush=True)
 
 
@@ -404,7 +419,7 @@ def _summary(args, run: _Run, metrics, seconds, checkpointer, resumed) -> dict:
   summary = {
     "algo": learner.name, "env": run.env.spec.name, "preset": _preset_name(args),
     "train_config": dataclasses.asdict(run.train_cfg), "learner_config": dataclasses.asdict(learner.config),
-    "runs": run.sweep.size, "seconds": seconds[-1],
+    "runs": run.sweep.size, "seconds": seconds[-1], "dtype": str(jnp.result_type(float)),
     "success_ever_rate": float(ever.mean()), "success_final_rate": float(success[:, -1].mean()),
     "first_success_iteration_mean": float(first[ever].mean()) if ever.any() else None,
     "final_test_reward_mean": float(np.asarray(metrics["test_reward"])[:, -1].mean()),
@@ -469,6 +484,13 @@ def main(argv=None) -> int:
 
   Exit codes: 0 success, 2 invalid arguments (nothing compiled), 3 NaN/Inf in a run."""
   args = build_parser().parse_args(argv)
+  # x64 for this call only (a scoped config, not a global switch), from before any array
+  # exists: the hyperparameters are checked in the run's dtype.
+  with jax.enable_x64(True) if args.x64 else contextlib.nullcontext():
+    return _main(args, argv)
+
+
+def _main(args, argv) -> int:
   try:
     run = _prepare(args, argv)
   except (ValueError, TypeError) as e:

@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import pytest
+import jax
 
 from dpp_jax import cli
 
@@ -241,6 +242,34 @@ def test_keeping_options_and_the_reading_flags_reach_the_run(tmp_path, capsys):
     rows = list(csv.DictReader(f))
   assert {"best_test_reward", "best_success", "stopped", "solve_jitter"} <= set(rows[0])
   assert all(float(r["action_bandwidth"]) == pytest.approx(1 / 0.0875, rel=1e-6) for r in rows)
+
+
+def test_x64_runs_in_float64_for_that_call_only(tmp_path, capsys):
+  """--x64: the run is float64 (summary.json says so; its random draws differ from float32's,
+  so the runs are not compared), and the process is back in float32 after the call."""
+  import jax.numpy as jnp
+
+  common = ["--dof", "2", "--kinematics", "analytic", "--iterations", "2", "--rollouts", "2", "--steps", "10",
+            "--capacity", "32", "--no-progress"]
+  assert cli.main([*common, "--x64", "--out", str(tmp_path / "f64")]) == 0
+  assert jnp.result_type(float) == jnp.float32
+  assert cli.main([*common, "--out", str(tmp_path / "f32")]) == 0
+  f64, f32 = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("f64", "f32"))
+  assert (f64["dtype"], f32["dtype"]) == ("float64", "float32")
+  assert "float64 learned more" not in capsys.readouterr().err  # the note is for n >= 10 in float32
+
+
+def test_float32_kernel_runs_from_10_dof_get_the_precision_note():
+  import argparse
+
+  def note(dof, algo="kdpp", x64=False):
+    run = cli._Run(None, None, None, None, type("L", (), {"name": algo})())
+    args = argparse.Namespace(env="reacher", dof=dof)
+    with jax.enable_x64(x64):
+      return cli._precision_note(args, run)
+
+  assert "--x64" in note(10) and "--x64" in note(40, "klspi")
+  assert note(5) is None and note(10, x64=True) is None and note(10, "sadpp") is None
 
 
 def test_kernel_flags_are_refused_for_other_learners(capsys):

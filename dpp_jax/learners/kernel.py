@@ -170,8 +170,8 @@ class KernelConfig:
       state equals s'_n bit for bit (`next_state_rows`), and only the others are computed,
       gathered (at most 1/`SUCCESSOR_GATHER` of a chunk's rows; all of them otherwise,
       for the whole batch under `vmap`, `batching.uniform_cond`); samples in any other
-      order are computed as they are. Nearly halves the sums' kernel evaluations (5 DOF,
-      iteration 50: accumulate 129 → … ms on this project's CPU, docs/benchmarks.md).
+      order are computed as they are. Nearly halves the sums' kernel evaluations (the
+      5-DOF fit at iteration 50: 123 → 90 ms on this project's CPU, docs/benchmarks.md).
       None (default): on for the CPU, off on a GPU or TPU, where the gather and the
       branch cost more than the products they save in a batch of runs. Exact up to float
       rounding (a row of a product may round differently from the same row in another).
