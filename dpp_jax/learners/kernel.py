@@ -181,7 +181,9 @@ class KernelConfig:
       ``"default"`` (one TF32 pass on a GPU). On the CPU all three are float32. The other
       products stay at the highest precision: the Gram enters every solve, whose systems
       are nearly singular (docs/results.md: float32 rounding alone made KDPP diverge on
-      the GPU). docs/benchmarks.md measures the cross term's error and speed per precision.
+      the GPU). Measured on one H100 at n = 40, C = 4096 (docs/benchmarks.md): "high" and
+      "default" make the product 2.5× faster, and its error of 4e-5 moves the LSTD-Q
+      solution's Q by 94 % of its range, so "highest" stays the default.
     regularizer: the scale λ of the ridge term. ``"sigma2_n"``: λ = σ²·N, Alg. 4 line 13
       and the 1/N-normalised loss of eq. 3.22. ``"sigma2"``: λ = σ², as eqs. 3.23 and
       5.1–5.3 print it ([K + σ²I]⁻¹). The thesis writes both; with σ = 0.1 and N = 25 000
