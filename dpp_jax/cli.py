@@ -367,7 +367,7 @@ def _precision_note(args, run: _Run) -> str | None:
           or jnp.result_type(float) == jnp.float64):
     return None
   return ("float32: from 10 DOF on the kernel solves are nearly singular, and float64 learned more on the GPU "
-          "(10 DOF: no run diverged against 37 of 50; 20 DOF: success 45 % against 18 %); --x64 runs in float64")
+          "(10 DOF: no run diverged against 37 of 50; 20 DOF: success 36 % against 18 %); --x64 runs in float64")
 
 
 def _announce(args, run: _Run, checkpointer, resumed) -> None:
