@@ -7,17 +7,15 @@
 # MuJoCo: carry the wheels (see gpu_session.sh for the pip download line) in .whl.
 #
 # What is still to run, one device call (<= 600 s) per line, most valuable first (docs/gpu.md):
-#   (session 17 ran the min_pivot_ratio and --x64 rows at C = 2048: float64 stops the divergence,
-#    docs/results.md; a float64 row at C = 4096 on 50 seeds is the natural next one:
-#    RHO_EXTRA="--iterations 100 --x64", RHO_SEEDS=50 RHO_OFFSET=100)
-#   RHO_DOFS=10 RHO_ANGLES=relative RHO_A=3 RHO_S=0.7 RHO_TOL=0.1 RHO_SEEDS=100 RHO_OFFSET=300 \
-#     bash scripts/gpu_run.sh reading_rho_s   # issue 15: the `reading` preset's rows at 100 runs (session 14 ran 30-50;
-#     RHO_DOFS=20 RHO_S=1.5 RHO_TOL=0.05, RHO_DOFS=40 RHO_S=2 RHO_TOL=0.05 likewise; 40 DOF x 100 may need 2 calls)
+#   (session 18 ran the reading rows in float64 at 5, 10, 20, 40 DOF, the roofline and the
+#    cross_precision stage: docs/results.md, docs/benchmarks.md)
+#   CAP_TAG=_rho2 CAP_THESIS_S=560 CAP_EXTRA="--state-bandwidth 2" bash scripts/gpu_run.sh cap_thesis
+#       # issue 15: the cap with rho_s = 2 (compiling alone takes 150-205 s on the card; two shorter calls ended early)
+#   RHO_DOFS=10 RHO_ANGLES=relative RHO_A=3 RHO_S=0.7 RHO_TOL=0.1 RHO_SEEDS=50 RHO_OFFSET=150 \
+#     RHO_EXTRA="--iterations 100 --x64" bash scripts/gpu_run.sh reading_rho_s   # issue 15: 50 more float64 runs at 10 DOF
+#   GRID_DOFS=20 GRID_ALGOS=klspi bash scripts/gpu_run.sh fig5_2   # issue 19: the rest of Fig. 5.2 (sessions 17-18 ran
+#     the other 11 cells; KLSPI at 20 DOF alone needs ~305 s of fits); then GRID_DOFS=40
 #   DEEP_DOFS=20,40 DEEP_SEEDS=10-29 bash scripts/gpu_run.sh deep deep_bench   # issue 18: relative angles from 20 DOF; speed at 40
-#   (cap_thesis ran on the CPU in session 16: docs/results_hand.md; the stage stays for a rerun at other settings)
-#   bash scripts/gpu_run.sh roofline   # issue 19: the roofline on the card
-#   GRID_DOFS=20 GRID_ALGOS=klspi bash scripts/gpu_run.sh fig5_2   # issue 19: the rest of Fig. 5.2 (session 17 ran
-#     n <= 10, KDPP and KLSPE at 20 DOF; KLSPI at 20 DOF alone ran past 5.5 min); then GRID_DOFS=40
 #   READING_DOFS=20 READING_SEEDS=25 bash scripts/gpu_run.sh reading_kdpp   # issue 15; 200 runs at 20 DOF need
 #       107 GiB (session 13, out of an H100's memory): 25 seeds x 2 action widths = 50 runs fit
 #   CAP_TUNED_S=200 bash scripts/gpu_run.sh ch5_20_kdpp bench_pref finger cap_tuned   # issue 2; hand timings
