@@ -37,7 +37,7 @@ import dataclasses  # noqa: E402
 
 
 def bench_train(dof: int, batch: int, iterations: int | None, kinematics: str, capacity: int | None,
-                buckets: int | None = None, column_block: int | None = None):
+                buckets: int | None = None, column_block: int | None = None, successor_rows: int | None = None):
   preset = thesis_preset(dof)
   cfg = preset.train if iterations is None else dataclasses.replace(preset.train, iterations=iterations)
   env = envs_mjx.make_env("reacher", dof=dof, kinematics=kinematics)
@@ -48,6 +48,8 @@ def bench_train(dof: int, batch: int, iterations: int | None, kinematics: str, c
     learner_kw["buckets"] = buckets
   if column_block is not None:
     learner_kw["column_block"] = column_block
+  if successor_rows is not None:
+    learner_kw["successor_rows"] = bool(successor_rows)
   learner = kdpp(env.spec, **learner_kw)
   sweep = make_sweep(preset.hparams, seeds=range(batch))
   _, metrics, seconds = timed_sweep(make_train(env, learner, cfg), sweep)
@@ -57,7 +59,7 @@ def bench_train(dof: int, batch: int, iterations: int | None, kinematics: str, c
   return dict(
     dof=dof, batch=batch, iterations=cfg.iterations, rollouts=cfg.rollouts, steps=cfg.steps,
     capacity=learner.config.capacity, buckets=learner.config.buckets,
-    column_block=learner.config.column_block, kinematics=kinematics, compile_s=compile_s, run_s=run_s,
+    column_block=learner.config.column_block, successor_rows=learner.config.successor_rows, kinematics=kinematics, compile_s=compile_s, run_s=run_s,
     s_per_iteration=run_s / cfg.iterations, samples_per_s=samples / run_s,
     dict_size_mean=float(size.mean()), dict_full=int(np.asarray(metrics["dictionary_full"]).any(axis=1).sum()),
     success_ever=float(np.asarray(metrics["success"]).any(axis=1).mean()),
@@ -131,6 +133,8 @@ def main(argv=None):
                  "full capacity; default: the library's)")
   p.add_argument("--column-block", default="", help="KernelConfig.column_block values, e.g. 0,128 (0: the kernel "
                  "rows at all C slots at once; default: the library's)")
+  p.add_argument("--successor-rows", default="", help="KernelConfig.successor_rows values, e.g. 0,1 (default: "
+                 "the library's, on for the CPU)")
   p.add_argument("--kinematics", default="mjx")
   p.add_argument("--pref-states", type=int, default=10000)
   p.add_argument("--pref-capacity", default="1024,4096")
@@ -140,14 +144,15 @@ def main(argv=None):
   device = device_name()
   print(f"device: {device}; jax {jax.__version__}")
   rows = []
-  header = f"{'dof':>4} {'B':>4} {'T':>3} {'C':>5} {'bkt':>4} {'blk':>4} {'compile s':>10} {'run s':>9} {'s/iter':>8} {'samples/s':>11} {'dict':>7} {'full':>4} {'succ':>5}"
+  header = f"{'dof':>4} {'B':>4} {'T':>3} {'C':>5} {'bkt':>4} {'blk':>4} {'srow':>4} {'compile s':>10} {'run s':>9} {'s/iter':>8} {'samples/s':>11} {'dict':>7} {'full':>4} {'succ':>5}"
   print(header, flush=True)
   for dof in [int(d) for d in args.dofs.split(",") if d]:  # --dofs '' skips the training rows
-    for batch, capacity, buckets, block in itertools.product(map(int, args.batch.split(",")), _ints(args.capacity),
-                                                             _ints(args.buckets), _ints(args.column_block)):
-      r = bench_train(dof, batch, args.iterations, args.kinematics, capacity, buckets, block)
+    for batch, capacity, buckets, block, succ in itertools.product(
+        map(int, args.batch.split(",")), _ints(args.capacity), _ints(args.buckets), _ints(args.column_block),
+        _ints(args.successor_rows)):
+      r = bench_train(dof, batch, args.iterations, args.kinematics, capacity, buckets, block, succ)
       rows.append(r)
-      print(f"{dof:>4} {batch:>4} {r['iterations']:>3} {r['capacity']:>5} {r['buckets']:>4} {str(r['column_block']):>4} {r['compile_s']:>10.2f} {r['run_s']:>9.2f} "
+      print(f"{dof:>4} {batch:>4} {r['iterations']:>3} {r['capacity']:>5} {r['buckets']:>4} {str(r['column_block']):>4} {str(r['successor_rows']):>4} {r['compile_s']:>10.2f} {r['run_s']:>9.2f} "
             f"{r['s_per_iteration']:>8.3f} {r['samples_per_s']:>11.0f} {r['dict_size_mean']:>7.1f} {r['dict_full']:>4} {r['success_ever']:>5.2f}", flush=True)
   prefs = []
   print(f"\nPsi(s, all actions), {args.pref_states} states: factorised vs naive")

@@ -66,6 +66,9 @@ for s in "$@"; do
     # issue 19, item 2: KLSPI's cross term at bf16x3 and TF32 (KernelConfig.cross_precision), error and speed.
     cross_precision) stage cross_precision 240 python3 scripts/roofline.py --dofs "${ROOF_DOFS:-20,40}" --capacity 4096 \
                        --cross-precisions high,default --json /tmp/res/cross_precision.json ;;
+    # issue 19: KernelConfig.successor_rows (the next states' kernel rows from the next row) against off, on the card.
+    successor_rows) stage successor_rows 200 python3 scripts/bench.py --dofs "${SUCC_DOFS:-10}" --batch 100 --iterations 10 \
+                      --kinematics analytic --successor-rows 0,1 --pref-capacity "" --json /tmp/res/bench_successor_rows.json ;;
     bench40) stage bench40 100 python3 scripts/bench.py --dofs 40 --batch 1 --kinematics analytic \
                --pref-states 50000 --pref-capacity 1024,4096 --json /tmp/res/bench_gpu_40.json ;;
     # issue 19, item 4: Fig. 5.2 complete; each cell's 100 runs split into calls that fit the card
