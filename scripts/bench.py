@@ -134,7 +134,7 @@ def main(argv=None):
   p.add_argument("--column-block", default="", help="KernelConfig.column_block values, e.g. 0,128 (0: the kernel "
                  "rows at all C slots at once; default: the library's)")
   p.add_argument("--successor-rows", default="", help="KernelConfig.successor_rows values, e.g. 0,1 (default: "
-                 "the library's, on for the CPU)")
+                 "the library's, on)")
   p.add_argument("--kinematics", default="mjx")
   p.add_argument("--pref-states", type=int, default=10000)
   p.add_argument("--pref-capacity", default="1024,4096")

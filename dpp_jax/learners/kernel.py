@@ -171,10 +171,10 @@ class KernelConfig:
       gathered (at most 1/`SUCCESSOR_GATHER` of a chunk's rows; all of them otherwise,
       for the whole batch under `vmap`, `batching.uniform_cond`); samples in any other
       order are computed as they are. Nearly halves the sums' kernel evaluations (the
-      5-DOF fit at iteration 50: 123 → 90 ms on this project's CPU, docs/benchmarks.md).
-      None (default): on for the CPU, off on a GPU or TPU, where the gather and the
-      branch cost more than the products they save in a batch of runs. Exact up to float
-      rounding (a row of a product may round differently from the same row in another).
+      5-DOF fit at iteration 50: 123 → 90 ms on this project's CPU; 100 runs at 10 DOF on
+      one H100: 0.55 → 0.41 s for 10 iterations; docs/benchmarks.md). True by default;
+      False computes every next state's row. Exact up to float rounding (a row of a
+      product may round differently from the same row in another).
     cross_precision: the precision of LSTD-Q's cross term ΦᵀΦ'_π (KLSPI), the one
       O(N·C²) product recomputed every iteration: ``"highest"`` (default; float32, or
       float64 under x64), ``"high"`` (on a GPU three bf16 passes, bf16×3) or
@@ -231,7 +231,7 @@ class KernelConfig:
   gram_window: int = 32
   column_block: int | None = None
   chunk_batches: int | None = None
-  successor_rows: bool | None = None
+  successor_rows: bool = True
   cross_precision: Literal["highest", "high", "default"] = "highest"
   prior: Literal["zero", "mean", "min"] = "mean"
   regularizer: Literal["sigma2_n", "sigma2"] = "sigma2_n"
@@ -256,9 +256,8 @@ class KernelConfig:
       check_positive_int("column_block", self.column_block, minimum=0)
     if self.chunk_batches is not None:
       check_positive_int("chunk_batches", self.chunk_batches, minimum=0)
-    if self.successor_rows is not None and not isinstance(self.successor_rows, bool):
-      raise ValueError(f"successor_rows must be True, False or None (the backend's default), "
-                       f"got {self.successor_rows!r}")
+    if not isinstance(self.successor_rows, bool):
+      raise ValueError(f"successor_rows must be True or False, got {self.successor_rows!r}")
     if self.cross_precision not in ("highest", "high", "default"):
       raise ValueError(f"cross_precision must be 'highest', 'high' or 'default', got {self.cross_precision!r}")
     if self.ridge not in ("feature", "sor"):
@@ -636,19 +635,13 @@ def cross_precision(ks: KernelSpec):
   return CROSS_PRECISIONS[ks.config.cross_precision]
 
 
-def successor_rows(ks: KernelSpec) -> bool:
-  """`KernelConfig.successor_rows`, with None as the backend's default (on for the CPU)."""
-  setting = ks.config.successor_rows
-  return jax.default_backend() == "cpu" if setting is None else setting
-
-
 def next_state_rows(ks: KernelSpec, grown: KernelState, rows: Transitions, k_tm1, f_tm1, rho_s):
   """([B, C] k_s(s'_n, D_s), [B, A] f_k(s'_n, ·)) for a chunk of samples, given the same at
   its states s_n (`k_tm1`, `f_tm1`). With `successor_rows` the rows whose next state is
   the next row's state (equal bit for bit) are that row's, and only the others (a
   rollout's last step) are computed, by a gather of at most B / `SUCCESSOR_GATHER` rows;
   more than that, and the whole chunk is computed."""
-  if not successor_rows(ks):
+  if not ks.config.successor_rows:
     k_t = filled_state_kernel(ks, grown.dictionary, rows.next_obs, rho_s)
     return k_t, filled_values(ks, grown, k_t)
   b = rows.obs.shape[0]
