@@ -85,7 +85,9 @@ def reading_preset(dof: int) -> Preset:
   """`thesis` (λ = σ², zero prior, §5.2.1's γ, σ, η, T, I, J) with ρ_s, TOL, ρ_a and the
   capacity of `READING_ROWS` for n: TOL departs from the stated 0.025 at n = 5 and 10 (a
   dictionary 3.4× smaller at 5 DOF with the same success on seeds 0–9; 0.025 fills 4096
-  slots at 10)."""
+  slots at 10). At 10 and 20 DOF these rows learn more in float64 (`dpp-train --x64`: no
+  runaway at 10 DOF, success 0.36 against 0.18 at 20; docs/results.md); a preset cannot
+  switch the dtype, which is the process's."""
   thesis = thesis_preset(dof)
   _, rho_s, tol, rho_a, capacity = next((row for row in READING_ROWS if dof <= row[0]), READING_ROWS[-1])
   return Preset(
