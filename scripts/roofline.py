@@ -552,14 +552,20 @@ def main(argv=None):
       t0 = time.perf_counter()
       group(n, c, args.samples, args, rows, ceil)
       print(f"| (group n={n}, C={c}: {time.perf_counter() - t0:.0f} s) | | | | | | | | | | |", flush=True)
+      write_json(args, device, first, None, groups, rows, time.perf_counter() - t_start)  # a cut run keeps its groups
   last = ceilings(args.repeats)
   total = time.perf_counter() - t_start
   print(f"\nceilings at end: matmul {last['matmul_gflops']:.1f} GFLOP/s, copy {last['copy_gbs']:.2f} GB/s, "
         f"exp {last['exp_gps']:.3f} G/s; table time {total:.0f} s")
+  write_json(args, device, first, last, groups, rows, total)
+
+
+def write_json(args, device, first, last, groups, rows, seconds):
+  """The rows and ceilings so far to --json (if given), rewritten after every group."""
   if args.json:
     with open(args.json, "w") as f:
       json.dump(dict(device=device, jax=jax.__version__, args=vars(args), ceilings_start=first, ceilings_end=last,
-                     groups=groups, rows=rows, seconds=total), f, indent=2, default=str)
+                     groups=groups, rows=rows, seconds=seconds), f, indent=2, default=str)
 
 
 if __name__ == "__main__":
