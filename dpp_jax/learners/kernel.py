@@ -663,6 +663,18 @@ def next_state_rows(ks: KernelSpec, grown: KernelState, rows: Transitions, k_tm1
                       rho_s)
 
 
+def old_rows_window(ks: KernelSpec, phi, old, idx, in_range, size):
+  """`window_columns` of the earlier iterations' rows (`old` [B] 0/1 weights), skipped
+  when the window holds no new slot (most late iterations): its columns are then 0."""
+  def empty(*_):
+    return jnp.zeros((gram_window(ks), ks.capacity), _dtype()), jnp.zeros((gram_window(ks),), _dtype())
+
+  def product(phi, old, idx, in_range, size):
+    return window_columns(ks, phi * old[:, None], idx, in_range, size)
+
+  return uniform_cond(jnp.all(in_range == 0), empty, product, phi, old, idx, in_range, size)
+
+
 def accumulate_chunk(ks: KernelSpec, grown: KernelState, k_a, rows: Transitions, valid, rho_s, hp: HParams,
                      sums: _Sums, filled=None, window=None) -> _Sums:
   """The sums of steps 2–3 over one chunk of reused samples (`valid` [B] 0/1 weights;
@@ -694,11 +706,7 @@ def accumulate_chunk(ks: KernelSpec, grown: KernelState, k_a, rows: Transitions,
                          phi_sum=sums.phi_sum + jnp.sum(phi_w, axis=0))
   elif window is not None:
     idx, in_range, old = window
-    # No new entry (most late iterations): the window's columns are 0 without the product.
-    cols, col_sum = uniform_cond(jnp.all(in_range == 0), lambda *_: (jnp.zeros(sums.new_cols.shape, _dtype()), jnp.zeros(sums.new_col_sum.shape, _dtype())),
-                                 lambda phi, old, idx, in_range, size: window_columns(ks, phi * old[:, None], idx,
-                                                                                      in_range, size),
-                                 phi, old, idx, in_range, size)
+    cols, col_sum = old_rows_window(ks, phi, old, idx, in_range, size)
     sums = sums._replace(new_cols=sums.new_cols + cols, new_col_sum=sums.new_col_sum + col_sum)
   y_valid = jnp.where(valid > 0, y, 0.0)  # statistics over valid targets only
   return sums._replace(y_sum=sums.y_sum + jnp.sum(y_valid), y_sq=sums.y_sq + jnp.sum(y_valid**2),
