@@ -49,6 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dpp_jax import operators
+from dpp_jax.batching import every_run
 from dpp_jax.buffer import (Buffer, Transitions, buffer_add, buffer_init, buffer_valid_mask, masked_mean, newest_rows,
                             quarantine)
 from dpp_jax.env import Env
@@ -403,19 +404,6 @@ def loop_run(loop: Loop, state: TrainState, hparams: HParams, num_iterations: in
   if plan is None or len(plan.ladder) == 1:
     return jax.lax.scan(lambda s, x: loop_iteration(loop, hparams, s, x), state, None, length=num_iterations)
   return bucketed_run(loop, plan, state, hparams, num_iterations)
-
-
-@jax.custom_batching.custom_vmap
-def every_run(x):
-  """bool []: `x`, and under `jax.vmap` whether `x` holds for every run of the batch, as
-  one unbatched value (so a `while_loop` on it stays one loop, not a masked one)."""
-  return x
-
-
-@every_run.def_vmap
-def _every_run_vmap(axis_size, in_batched, x):
-  del axis_size
-  return every_run(jnp.all(x, axis=0) if in_batched[0] else x), False  # nested vmaps reduce level by level
 
 
 def _resize_run(plan: CapacityPlan, state: TrainState, capacity: int) -> TrainState:

@@ -11,7 +11,8 @@ from dpp_jax.hparams import HParams
 from dpp_jax.learners import kdpp, klspe, klspi
 from dpp_jax.learners.kernel import KernelConfig, capacity_ladder, resize_state
 from dpp_jax.sweep import make_sweep
-from dpp_jax.train import TrainConfig, every_run, make_train, make_trainer
+from dpp_jax.batching import every_run
+from dpp_jax.train import TrainConfig, make_train, make_trainer
 from toy_env import LineWorld
 
 FACTORIES = {"kdpp": kdpp, "klspi": klspi, "klspe": klspe}
