@@ -103,6 +103,8 @@ TARGETS = ("dpp", "greedy")
 CPU_COLUMN_BLOCK = 128  # KernelConfig.column_block=None on the CPU backend (docs/benchmarks.md)
 CPU_CHUNK_BATCHES = 2  # KernelConfig.chunk_batches=None on the CPU backend (docs/benchmarks.md)
 SUCCESSOR_GATHER = 8  # successor_rows: at most 1/8 of a chunk's next states are computed by a gather
+CROSS_PRECISIONS = {"highest": jax.lax.Precision.HIGHEST, "high": jax.lax.Precision.HIGH,
+                    "default": jax.lax.Precision.DEFAULT}  # KernelConfig.cross_precision
 BUCKET_GROWTH = 4  # capacity buckets b, 4b, 16b, …: each is one more copy of the iteration to compile
 UPDATES = ("one_shot", "iterative")
 
@@ -258,7 +260,7 @@ class KernelConfig:
       check_positive_int("chunk_batches", self.chunk_batches, minimum=0)
     if not isinstance(self.successor_rows, bool):
       raise ValueError(f"successor_rows must be True or False, got {self.successor_rows!r}")
-    if self.cross_precision not in ("highest", "high", "default"):
+    if self.cross_precision not in CROSS_PRECISIONS:
       raise ValueError(f"cross_precision must be 'highest', 'high' or 'default', got {self.cross_precision!r}")
     if self.ridge not in ("feature", "sor"):
       raise ValueError(f"ridge must be 'feature' or 'sor', got {self.ridge!r}")
@@ -626,10 +628,6 @@ def window_columns(ks: KernelSpec, phi, idx, in_range, size):
   return filled_left_product(ks, sub.T, phi, size), jnp.sum(sub, axis=0)
 
 
-CROSS_PRECISIONS = {"highest": jax.lax.Precision.HIGHEST, "high": jax.lax.Precision.HIGH,
-                    "default": jax.lax.Precision.DEFAULT}
-
-
 def cross_precision(ks: KernelSpec):
   """The `jax.lax.Precision` of LSTD-Q's cross term (`KernelConfig.cross_precision`)."""
   return CROSS_PRECISIONS[ks.config.cross_precision]
@@ -641,16 +639,15 @@ def next_state_rows(ks: KernelSpec, grown: KernelState, rows: Transitions, k_tm1
   the next row's state (equal bit for bit) are that row's, and only the others (a
   rollout's last step) are computed, by a gather of at most B / `SUCCESSOR_GATHER` rows;
   more than that, and the whole chunk is computed."""
-  if not ks.config.successor_rows:
-    k_t = filled_state_kernel(ks, grown.dictionary, rows.next_obs, rho_s)
+  def computed(grown, next_obs, *_):
+    k_t = filled_state_kernel(ks, grown.dictionary, next_obs, rho_s)
     return k_t, filled_values(ks, grown, k_t)
+
+  if not ks.config.successor_rows:
+    return computed(grown, rows.next_obs)
   b = rows.obs.shape[0]
   gather = max(1, b // SUCCESSOR_GATHER)
   chained = jnp.concatenate([jnp.all(rows.next_obs[:-1] == rows.obs[1:], axis=1), jnp.zeros((1,), bool)])
-
-  def computed(grown, next_obs, k_tm1, f_tm1, chained, rho_s):
-    k_t = filled_state_kernel(ks, grown.dictionary, next_obs, rho_s)
-    return k_t, filled_values(ks, grown, k_t)
 
   def gathered(grown, next_obs, k_tm1, f_tm1, chained, rho_s):
     # The last row is never chained, so it pads the gather: repeated indices write one value.
