@@ -3,6 +3,8 @@
 The public API; internals may move. No MuJoCo here: environments live in `envs_mjx`.
 """
 
+import importlib.metadata
+
 from dpp_jax import operators, tabular  # noqa: E402
 from dpp_jax.xla_flags import configure_cpu  # noqa: E402
 from dpp_jax.buffer import Buffer, Transitions, buffer_add, buffer_init  # noqa: E402
@@ -13,7 +15,7 @@ from dpp_jax.dictionary import (  # noqa: E402
   dictionary_init,
   dictionary_insert,
 )
-from dpp_jax.env import Env, EnvSpec  # noqa: E402
+from dpp_jax.env import Env, EnvSpec, Recipe  # noqa: E402
 from dpp_jax.hparams import HParams, validate_hparams  # noqa: E402
 from dpp_jax.kernels import gaussian_kernel, gaussian_kernel_matrix  # noqa: E402
 from dpp_jax.learners import (  # noqa: E402
@@ -38,12 +40,15 @@ from dpp_jax.operators import (  # noqa: E402
 )
 from dpp_jax.checkpoint import Checkpointer, train_with_checkpoints  # noqa: E402
 from dpp_jax.host import GymnasiumHostEnv, HostEnv, HostLoopError, HostTrainer, make_host_trainer  # noqa: E402
-from dpp_jax.presets import get_preset  # noqa: E402
+from dpp_jax.recipe import Setup, from_recipe, recipe_of  # noqa: E402
 from dpp_jax.sharding import batch_mesh, gather_to_host, run_sharded_sweep, shard_runs  # noqa: E402
 from dpp_jax.sweep import Sweep, make_sweep, run_sweep, select_run  # noqa: E402
 from dpp_jax.train import TrainConfig, Trainer, TrainState, make_train, make_trainer, rollout  # noqa: E402
 
-__version__ = "0.1.0"
+try:
+  __version__ = importlib.metadata.version("dpp-jax")
+except importlib.metadata.PackageNotFoundError:  # a source tree that was never installed
+  __version__ = "0+unknown"
 
 __all__ = [
   "ald_scores",
@@ -64,7 +69,7 @@ __all__ = [
   "gather_to_host",
   "gaussian_kernel",
   "gaussian_kernel_matrix",
-  "get_preset",
+  "from_recipe",
   "greedy_action",
   "GymnasiumHostEnv",
   "HostEnv",
@@ -87,11 +92,14 @@ __all__ = [
   "make_train",
   "make_trainer",
   "operators",
+  "Recipe",
+  "recipe_of",
   "rollout",
   "run_sharded_sweep",
   "run_sweep",
   "scaled_log_sum_exp",
   "select_run",
+  "Setup",
   "shard_runs",
   "softmax_policy",
   "Sweep",

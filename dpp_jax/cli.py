@@ -43,10 +43,10 @@ from dpp_jax import checkpoint as ckpt  # noqa: E402
 from dpp_jax import learners as learner_registry  # noqa: E402
 from dpp_jax.hparams import HParams, check_hparams_shapes  # noqa: E402
 from dpp_jax.learners.base import check_swept_fields  # noqa: E402
-from dpp_jax.presets import default_preset_name, env_preset, library_default_preset, reading_angles  # noqa: E402
+from dpp_jax.recipe import build_learner, learner_options as recipe_learner_options, recipe_names, recipe_of  # noqa: E402
 from dpp_jax.progress import LinePrinter, ProgressBar, wants_bar  # noqa: E402
 from dpp_jax.resources import check_run_fits  # noqa: E402
-from dpp_jax.results import metrics_rows, plot_learning_curves, write_csv, write_json  # noqa: E402
+from dpp_jax.outputs import metrics_rows, plot_learning_curves, write_csv, write_json  # noqa: E402
 from dpp_jax.sweep import SEED_LIMIT, make_sweep  # noqa: E402
 from dpp_jax.train import DIVERGENCE_FACTOR, TrainConfig, make_trainer  # noqa: E402
 
@@ -133,10 +133,17 @@ def _learner_capacity(learner):
   return capacity if isinstance(capacity, int) and not isinstance(capacity, bool) else None
 
 
-def help_epilog() -> str:
-  """The algorithms, environments and presets (with their values) for ``--help``."""
-  from dpp_jax.presets import ENV_PRESETS
+def _recipe_line(env_name: str, env, name: str) -> str:
+  recipe = recipe_of(env, name)
+  hp = " ".join(f"{k}={v:g}" for k, v in recipe.hparams.items())
+  learner = " ".join(f"{k}={v}" for k, v in recipe.learner.items())
+  flags = "".join(f" {flag}" for flag, on in (("keep_best", recipe.keep_best), ("x64", recipe.x64)) if on)
+  return (f"  {env_name} {name}: {recipe.algo} T={recipe.iterations} I={recipe.rollouts} J={recipe.steps or env.spec.horizon} "
+          f"{hp} {learner}{flags}")
 
+
+def help_epilog() -> str:
+  """The algorithms, environments and recipes (with their values) for ``--help``."""
   families = {
     "kernel dictionary (--capacity, --buckets, --column-block, --chunk-batches, --cross-precision, --ridge, --prior, --regularizer, --ridge-centre)": learner_registry.KERNEL_ALGOS,
     "RBF grid (--rbf-per-dim, --solver; ludpp/lulspi: --nearest, --active-capacity)": learner_registry.GRID_ALGOS,
@@ -145,22 +152,19 @@ def help_epilog() -> str:
   }
   lines = ["algorithms (--algo):"] + [f"  {', '.join(names)}: {what}" for what, names in families.items()]
   try:  # envs_mjx is the MuJoCo package; it is only named here, never required by dpp_jax
-    envs = ", ".join(importlib.import_module("envs_mjx").registered_envs())
+    envs_mjx = importlib.import_module("envs_mjx")
   except ImportError:
-    envs = "(envs_mjx is not installed)"
-  lines += ["", f"environments (--env): {envs}; reacher: --dof, --angles, --kinematics, --actions; "
-            "pendulum: --torques", "", "presets (--preset, by environment; the first is the env's default; flags "
-            "override them; reacher values at --dof 5):"]
-  for env_name, presets in ENV_PRESETS.items():
-    for name in presets:
-      preset = env_preset(name, env_name)
-      t, hp = preset.train, preset.hparams
-      values = " ".join(f"{k}={v:g}" for k, v in hp._asdict().items() if k in (
-        "eta", "eta_explore", "gamma", "sigma", "tol", "state_bandwidth", "action_bandwidth"))
-      learner = " ".join(f"{k}={v}" for k, v in preset.learner.items())
-      lines.append(f"  {env_name} {name}: T={t.iterations} I={t.rollouts} J={t.steps} {values} {learner}")
-  lines.append("  (at --dof >= 20 the reacher's thesis presets use I=10, TOL=0.05 and capacity 4096; an env "
-               "without presets runs HParams() and TrainConfig() with J = its horizon)")
+    return "\n".join(lines + ["", "environments: (envs_mjx is not installed)"])
+  lines += ["", f"environments (--env): {', '.join(envs_mjx.registered_envs())}; reacher: --dof, --angles, "
+            "--kinematics, --actions; pendulum: --torques", "",
+            "recipes (--recipe, each environment's own: env.recipe(name); flags override them; the reacher's at "
+            "--dof 5, relative angles):"]
+  for env_name in envs_mjx.registered_envs():
+    env = envs_mjx.make_env(env_name)
+    for name in recipe_names(env):
+      lines.append(_recipe_line(env_name, env, name))
+  lines.append("  (the reacher's recommended row changes with --dof and --angles: envs_mjx/recipes.py; an env "
+               "without recipes runs HParams() and TrainConfig() with J = its horizon)")
   return "\n".join(lines)
 
 
@@ -203,9 +207,10 @@ def build_parser() -> argparse.ArgumentParser:
                  help="reacher action set: 4n+1 single-joint moves (§5.2.1) or 3^n all-joint moves (§4.2.2)")
   p.add_argument("--torques", choices=["three", "nine"], default="three",
                  help="pendulum torque set: {-1,0,1} (§3.3) or {-2,-1.5,...,2} (§4.2.1)")
-  p.add_argument("--algo", default="kdpp", help=f"learner: {', '.join(learner_registry.LEARNERS)}")
-  p.add_argument("--preset", default=None,
-                 help="settings preset of --env (flags override; the list below); default: the env's first")
+  p.add_argument("--algo", default=None,
+                 help=f"learner: {', '.join(learner_registry.LEARNERS)} (default: the recipe's)")
+  p.add_argument("--recipe", default="recommended",
+                 help="the environment's settings to start from (env.recipe(name); flags override; the list below)")
   p.add_argument("--iterations", "-T", type=int, help="T, learning iterations")
   p.add_argument("--rollouts", "-I", type=int, help="I, rollouts per iteration")
   p.add_argument("--steps", "-J", type=int, help="J, steps per rollout")
@@ -217,8 +222,8 @@ def build_parser() -> argparse.ArgumentParser:
   _add_kernel_flags(p)
   p.add_argument("--stop-at-success", action="store_true",
                  help="the thesis's protocol: a run keeps its state from its first successful test on")
-  p.add_argument("--keep-best", action="store_true",
-                 help="keep the policy of the best test so far in the state (and checkpoints)")
+  p.add_argument("--keep-best", action=argparse.BooleanOptionalAction, default=None,
+                 help="keep the policy of the best test so far in the state and checkpoints (default: the recipe's)")
   p.add_argument("--rbf-per-dim", type=int, default=9, help="RBF-grid learners: centres per state dimension (default 9)")
   p.add_argument("--solver", choices=["primal", "dual"], default="primal",
                  help="sadpp/lspi/lspe: primal (M x M) or exact dual (N x N, any grid size, eq. 5.2); "
@@ -240,9 +245,9 @@ def build_parser() -> argparse.ArgumentParser:
                  help="persistent XLA compilation cache (default: $DPP_JAX_COMPILATION_CACHE or ~/.cache/dpp_jax/xla): "
                       "a second run of the same shapes skips compilation")
   p.add_argument("--no-compile-cache", action="store_true", help="compile every program afresh")
-  p.add_argument("--x64", action="store_true",
-                 help="run in float64 (JAX_ENABLE_X64): the kernel learners' nearly singular solves from 10 DOF "
-                      "on need it (docs/results.md, 'Float64 on the reading rows')")
+  p.add_argument("--x64", action=argparse.BooleanOptionalAction, default=None,
+                 help="run in float64 for this call (default: the recipe's; the reacher's from 10 DOF, where the "
+                      "kernel solves are nearly singular in float32)")
   p.add_argument("--on-nan", choices=["continue", "stop"], default="continue",
                  help="when a run flags NaN/Inf: finish all runs (default) or stop at once, keeping the last good checkpoint")
   return p
@@ -263,17 +268,15 @@ KERNEL_OPTIONS = ("capacity", "buckets", "column_block", "chunk_batches", "cross
                   "regularizer", "ridge_centre")
 
 
-def learner_options(args, env, preset, train_cfg) -> dict:
-  """The static learner configuration from the preset and the flags of the algorithm's family."""
+def learner_options(args, env, recipe, train_cfg) -> dict:
+  """The static learner configuration: the recipe's, then the flags of the algorithm's family."""
   if args.algo not in learner_registry.KERNEL_ALGOS:
     for flag in KERNEL_OPTIONS:
       if getattr(args, flag) is not None:
         raise ValueError(f"--{flag.replace('_', '-')} applies to the kernel learners ({', '.join(learner_registry.KERNEL_ALGOS)}), "
                          f"not to {args.algo}")
   if args.algo in learner_registry.GRID_ALGOS:
-    from dpp_jax.features import default_grid
-
-    options = dict(grid=default_grid(env.spec, per_state_dim=args.rbf_per_dim))
+    options = dict(rbf_per_dim=args.rbf_per_dim)
     if args.algo in ("ludpp", "lulspi"):
       options.update(num_nearest=args.nearest, capacity=args.active_capacity, solver=args.solver)
     else:
@@ -281,9 +284,7 @@ def learner_options(args, env, preset, train_cfg) -> dict:
       if args.solver == "dual":
         options["capacity"] = train_cfg.buffer_capacity
     return options
-  if args.algo in ("deep_dpp", "deep_fqi"):
-    return {}  # the MLP's static defaults (learners/deep.py); its step size is --learning-rate
-  options = dict(preset.learner)
+  options = recipe_learner_options(recipe, args.algo)
   for name in KERNEL_OPTIONS:
     if getattr(args, name) is not None:
       options[name] = getattr(args, name)
@@ -293,7 +294,7 @@ def learner_options(args, env, preset, train_cfg) -> dict:
 class _Run(NamedTuple):
   """What one `dpp-train` call trains, built and checked before anything compiles."""
 
-  preset: Any
+  recipe: Any
   train_cfg: TrainConfig
   sweep: Any
   env: Any
@@ -301,7 +302,7 @@ class _Run(NamedTuple):
 
 
 def _hparam_grid(args, base: HParams) -> tuple[HParams, dict]:
-  """(base, grid): a flag with one value replaces the preset's; a comma list is swept."""
+  """(base, grid): a flag with one value replaces the recipe's; a comma list is swept."""
   grid = {}
   for field in HPARAM_FLAGS.values():
     values = getattr(args, field)
@@ -314,73 +315,54 @@ def _hparam_grid(args, base: HParams) -> tuple[HParams, dict]:
   return base, grid
 
 
-def _preset_name(args) -> str:
-  return args.preset or default_preset_name(args.env) or "none (library defaults)"
-
-
-def _preset(args, env):
-  """--preset of --env (its default preset without the flag; `presets.ENV_PRESETS`), or, for
-  an environment without presets, the library defaults with J = its horizon."""
-  name = args.preset or default_preset_name(args.env)
-  if name is None:
-    return library_default_preset(env.spec.horizon)
-  return env_preset(name, args.env, dof=args.dof if args.env == "reacher" else None)
-
-
 def _prepare(args, argv) -> _Run:
   """Every check of the arguments, the environment, the learner and the run's memory.
 
   Raises ValueError / TypeError with the message `main` prints; nothing is compiled yet."""
   _check_env_flags(args.env, _given_flags(argv))
   env = build_env(args)
-  preset = _preset(args, env)
+  recipe = recipe_of(env, args.recipe)
+  if args.algo is None:
+    args.algo = recipe.algo
   given = dict(iterations=args.iterations, rollouts=args.rollouts, steps=args.steps)
-  train_cfg = dataclasses.replace(preset.train, **{k: v for k, v in given.items() if v is not None},
-                                  stop_at_success=args.stop_at_success, keep_best=args.keep_best)
-  base, grid = _hparam_grid(args, preset.hparams)
+  sizes = dict(iterations=recipe.iterations, rollouts=recipe.rollouts, steps=recipe.steps or env.spec.horizon)
+  sizes.update({k: v for k, v in given.items() if v is not None})
+  train_cfg = TrainConfig(**sizes, stop_at_success=args.stop_at_success or recipe.stop_at_success,
+                          keep_best=recipe.keep_best if args.keep_best is None else args.keep_best)
+  base, grid = _hparam_grid(args, HParams(**recipe.hparams))
   _check_seeds(args.seed_offset, args.seeds)
   sweep = make_sweep(base, range(args.seed_offset, args.seed_offset + args.seeds), grid)
   check_hparams_shapes(sweep.hparams, env.spec, batch_shape=(sweep.size,))
   if args.algo not in learner_registry.LEARNERS:
     raise ValueError(f"unknown algo {args.algo!r}; available: {', '.join(learner_registry.LEARNERS)}")
-  learner = learner_registry.make_learner(args.algo, env.spec, **learner_options(args, env, preset, train_cfg))
+  learner = build_learner(env, args.algo, learner_options(args, env, recipe, train_cfg))
   check_swept_fields(learner, grid)
   check_run_fits(train_cfg.iterations, train_cfg.rollouts, train_cfg.steps, env.spec.obs_size,
                  capacity=_learner_capacity(learner), runs=sweep.size)
   _check_outputs(args)
-  return _Run(preset, train_cfg, sweep, env, learner)
-
-
-def _angles_note(args) -> str | None:
-  """A note when the `reading` preset runs the reacher in another angle convention than its
-  row for n was chosen with (`presets.reading_angles`), else None."""
-  if args.env != "reacher" or _preset_name(args) != "reading" or args.angles == reading_angles(args.dof):
-    return None
-  return (f"the `reading` preset's {args.dof}-DOF row was chosen with --angles {reading_angles(args.dof)} "
-          f"(docs/results.md); this run has --angles {args.angles}")
+  return _Run(recipe, train_cfg, sweep, env, learner)
 
 
 def _precision_note(args, run: _Run) -> str | None:
-  """A note when a kernel learner runs the reacher from 10 DOF on in float32, where the
-  float64 rows of the reading study learned more (docs/results.md), else None."""
-  if (args.env != "reacher" or args.dof < 10 or run.learner.name not in learner_registry.KERNEL_ALGOS
-          or jnp.result_type(float) == jnp.float64):
+  """A note when the recipe was chosen in float64 and this call runs in float32, else None."""
+  if not run.recipe.x64 or jnp.result_type(float) == jnp.float64:
     return None
-  return ("float32: from 10 DOF on the kernel solves are nearly singular, and float64 learned more on the GPU "
-          "(10 DOF: no run diverged against 37 of 50; 20 DOF: success 36 % against 18 %); --x64 runs in float64")
+  return (f"float32, while the {args.recipe} recipe of {run.env.spec.name} was chosen in float64: its nearly "
+          f"singular kernel solves round differently in float32 and learn less ({run.recipe.source}); "
+          "drop --no-x64 to run it in float64")
 
 
 def _announce(args, run: _Run, checkpointer, resumed) -> None:
   if args.quiet:
     return
   cfg = run.train_cfg
-  print(f"dpp-train: {run.learner.name} on {run.env.spec.name}, preset {_preset_name(args)}, {run.sweep.size} run(s) "
+  print(f"dpp-train: {run.learner.name} on {run.env.spec.name}, recipe {args.recipe}, {run.sweep.size} run(s) "
         f"(T={cfg.iterations}, I={cfg.rollouts}, J={cfg.steps}), devices: {jax.devices()}")
   if resumed is not None:
     print(f"dpp-train: resuming from iteration {resumed.step} in {checkpointer.directory}")
-  for note in (_angles_note(args), _precision_note(args, run)):
-    if note:
-      print(f"dpp-train: note: {note}", file=sys.stderr)
+  note = _precision_note(args, run)
+  if note:
+    print(f"dpp-train: note: {note}", file=sys.stderr)
   print("dpp-train: compiling the training program (XLA); the first progress comes after it", flush=True)
 
 
@@ -417,7 +399,7 @@ def _summary(args, run: _Run, metrics, seconds, checkpointer, resumed) -> dict:
   ever = success.any(axis=1)
   first = np.where(ever, success.argmax(axis=1), -1)
   summary = {
-    "algo": learner.name, "env": run.env.spec.name, "preset": _preset_name(args),
+    "algo": learner.name, "env": run.env.spec.name, "recipe": args.recipe,
     "train_config": dataclasses.asdict(run.train_cfg), "learner_config": dataclasses.asdict(learner.config),
     "runs": run.sweep.size, "seconds": seconds[-1], "dtype": str(jnp.result_type(float)),
     "success_ever_rate": float(ever.mean()), "success_final_rate": float(success[:, -1].mean()),
@@ -445,8 +427,7 @@ def _write_outputs(args, run: _Run, metrics, seconds) -> None:
   hp_columns = {f: v if v.ndim == 1 else v.reshape(v.shape[0], -1)[:, 0] for f, v in hp_columns.items()}
   header, rows = metrics_rows(metrics, run.sweep.seeds, hp_columns, np.asarray(seconds))
   write_csv(os.path.join(args.out, "metrics.csv"), header, rows)
-  preset = f"preset {_preset_name(args)}"
-  labels = [", ".join(f"{k}={v:g}" for k, v in row.items()) or preset for row in run.sweep.grid]
+  labels = [", ".join(f"{k}={v:g}" for k, v in row.items()) or f"recipe {args.recipe}" for row in run.sweep.grid]
   plot_learning_curves(os.path.join(args.out, "learning_curve.png"), metrics, labels,
                        title=f"{run.learner.name} on {run.env.spec.name}",
                        success_threshold=run.env.spec.success_threshold)
@@ -486,8 +467,19 @@ def main(argv=None) -> int:
   args = build_parser().parse_args(argv)
   # x64 for this call only (a scoped config, not a global switch), from before any array
   # exists: the hyperparameters are checked in the run's dtype.
-  with jax.enable_x64(True) if args.x64 else contextlib.nullcontext():
+  with jax.enable_x64(True) if _wants_x64(args) else contextlib.nullcontext():
     return _main(args, argv)
+
+
+def _wants_x64(args) -> bool:
+  """--x64 / --no-x64, else the recipe's `x64` (False where the environment cannot be
+  built: `_prepare` then reports why)."""
+  if args.x64 is not None:
+    return args.x64
+  try:
+    return recipe_of(build_env(args), args.recipe).x64
+  except (ValueError, TypeError):
+    return False
 
 
 def _main(args, argv) -> int:

@@ -15,13 +15,20 @@ the number of discrete actions, an encoding of each action as a vector
 features see `obs / obs_scale`), the default horizon J and the success threshold of
 the greedy test rollout. No MuJoCo here: learners import this module, environments
 implement it.
+
+An environment may also say how to learn it: ``env.recipe(name="recommended")`` returns a
+`Recipe` (plain data: a learner name and options, hyperparameters, the loop's sizes), which
+`dpp_jax.from_recipe` turns into a learner, a `TrainConfig` and `HParams`. The recipe lives
+with the environment because the settings that learn a task are a property of the task;
+`dpp_jax` holds the algorithms and stays neutral (`HParams()` is a starting point, not a
+recipe for any task).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Literal, Protocol
+from typing import Any, Literal, Mapping, Protocol
 
 import jax
 import numpy as np
@@ -100,6 +107,51 @@ class Env(Protocol):
   def observe(self, params: Any, state: Any) -> Any: ...
 
 
+RECOMMENDED = "recommended"
+
+
+@dataclasses.dataclass(frozen=True)
+class Recipe:
+  """How to learn one environment: what `dpp_jax.from_recipe` builds a run from.
+
+  Plain data (no learner or trainer types), so that environments can state it without
+  importing the trainer.
+
+  Attributes:
+    algo: the learner's name (`dpp_jax.learners.LEARNERS`).
+    learner: static options of that learner's constructor (e.g. ``capacity``, ``prior``).
+    hparams: `HParams` fields that differ from `HParams()`.
+    iterations, rollouts: T and I of the loop.
+    steps: J, steps per rollout; None takes the spec's horizon.
+    keep_best: keep the policy of the best test so far (`TrainConfig.keep_best`).
+    stop_at_success: the thesis's stopping protocol (`TrainConfig.stop_at_success`).
+    x64: the settings were chosen in float64, and float32 rounding changes what they learn
+      (a process-wide switch: `from_recipe` warns when it is off; `dpp-train` turns it on
+      for its call).
+    source: where the settings were found and measured (a page under docs/).
+  """
+
+  algo: str = "kdpp"
+  learner: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+  hparams: Mapping[str, float] = dataclasses.field(default_factory=dict)
+  iterations: int = 50
+  rollouts: int = 5
+  steps: int | None = None
+  keep_best: bool = False
+  stop_at_success: bool = False
+  x64: bool = False
+  source: str = ""
+
+  def __post_init__(self):
+    object.__setattr__(self, "learner", dict(self.learner))
+    object.__setattr__(self, "hparams", dict(self.hparams))
+
+
+def unknown_recipe(env_name: str, name: str, names) -> ValueError:
+  """The one-line error for a recipe an environment does not have."""
+  return ValueError(f"no recipe {name!r} for env {env_name!r}; its recipes: {', '.join(names)}")
+
+
 @functools.partial(jax.jit, static_argnums=0)
 def _step(env, params, state, action):
   return env.step(params, state, action)
@@ -108,12 +160,16 @@ def _step(env, params, state, action):
 @dataclasses.dataclass(frozen=True)
 class StepOnce:
   """`env` with its `step` under one `jax.jit` (a nested call, the same computation): a
-  program with several rollouts (exploration and greedy test; the t-SNE rollouts of the
-  cap study) then traces the step once instead of once per rollout, ~10 s of tracing
-  each for MJX's bottle cap on a CPU. Measured on the cap study's --small version:
-  tracing 21 → 10 s and XLA compilation 37 → 20 s per variant, the same run time."""
+  program with several rollouts (exploration and greedy test) then traces the step once
+  instead of once per rollout, which matters where a step is an expensive MJX trace (the
+  bottle cap; docs/reference/performance.md). Other attributes (``recipe``) are `env`'s."""
 
   env: Any
+
+  def __getattr__(self, name):
+    if name == "env":  # not set yet (copy, unpickling): no recursion through __getattr__
+      raise AttributeError(name)
+    return getattr(self.env, name)
 
   @property
   def spec(self):

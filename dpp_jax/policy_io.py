@@ -13,7 +13,7 @@ rebuilds the learner (`learner_from_meta`), the `TrainConfig` and the hyperparam
 from that meta, rebuilds the meta from them and lets `Checkpointer.restore` compare it
 with the saved one before it reads any array, so a changed library default fails loudly
 (`CheckpointMismatchError`) instead of replaying another policy. The environment is the
-caller's (`env_from_meta`, e.g. `envs_mjx.hand_tasks.env_from_meta`): this package
+caller's (`env_from_meta`, e.g. `scripts.studies.hand_tasks.env_from_meta`): this package
 imports no MuJoCo.
 
 A checkpoint of a sweep (a batched state, [B] runs) restores too: `run` picks one.

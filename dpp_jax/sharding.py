@@ -30,7 +30,7 @@ Conventions:
 
 from __future__ import annotations
 
-from typing import Any, Callable, Literal, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Literal, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -38,7 +38,9 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from dpp_jax.sweep import Sweep
+if TYPE_CHECKING:  # sweep builds on this module; the type is only named here
+  from dpp_jax.sweep import Sweep
+
 
 BATCH_AXIS = "batch"
 
@@ -173,7 +175,7 @@ def shard_runs(
 
 def sharded_sweep_program(
   train: Callable[[jax.Array, Any], tuple[Any, dict]],
-  sweep: Sweep,
+  sweep: "Sweep",
   devices: Sequence[jax.Device] | None = None,
   *,
   per_device: Literal["auto", "vmap", "map"] = "auto",
@@ -181,7 +183,7 @@ def sharded_sweep_program(
   """The jitted sharded program and its padded, placed inputs: ``program(*inputs)`` runs
   the sweep (with the padding rows at the end). Build once, call as often as wanted (for
   timing, or to rerun without recompiling); `run_sharded_sweep` is the one-shot form."""
-  if not isinstance(sweep, Sweep):
+  if not all(hasattr(sweep, field) for field in ("keys", "hparams", "size")):
     raise TypeError(f"sweep must be a dpp_jax.Sweep, got {type(sweep).__name__}")
   mesh = batch_mesh(devices)
   key_bits, wrap_keys = _key_data(sweep.keys)
@@ -192,7 +194,7 @@ def sharded_sweep_program(
 
 def run_sharded_sweep(
   train: Callable[[jax.Array, Any], tuple[Any, dict]],
-  sweep: Sweep,
+  sweep: "Sweep",
   devices: Sequence[jax.Device] | None = None,
   *,
   per_device: Literal["auto", "vmap", "map"] = "auto",

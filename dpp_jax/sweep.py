@@ -20,6 +20,7 @@ import numpy as np
 
 from dpp_jax.hparams import HParams, check_hparams_shapes, run_dtype, validate_hparams
 from dpp_jax.learners.base import check_swept_fields
+from dpp_jax.sharding import run_sharded_sweep
 
 
 class Sweep(NamedTuple):
@@ -167,8 +168,6 @@ def run_sweep(train, sweep: Sweep, *, shard: bool = False, devices=None):
   env's spec); `train` does not carry the spec, so shapes are not checked again here.
   """
   if shard or devices is not None:
-    from dpp_jax.sharding import run_sharded_sweep  # sharding imports this module
-
     return run_sharded_sweep(train, sweep, devices)
   return jax.jit(jax.vmap(train))(sweep.keys, sweep.hparams)
 

@@ -119,7 +119,7 @@ import numpy as np
 from jax.typing import ArrayLike
 
 from dpp_jax.env import EnvSpec
-from envs_mjx import pam
+from envs_mjx import pam, recipes
 from envs_mjx._checks import check_init_pressure, check_signs, default_float, is_concrete
 from envs_mjx._pam_hand import (
   PAMHandEnv, half_pi_spec, mjx_step, muscle_params, put_mjx, step_times, tendon_muscle_forces, valve_schedule,
@@ -448,6 +448,12 @@ class BottleCap(PAMHandEnv):
     object.__setattr__(self, "spec", spec)
 
   # Params ---------------------------------------------------------------------------------
+
+  recipe_names = recipes.NAMES
+
+  def recipe(self, name: str = recipes.RECOMMENDED):
+    """The settings that learn the unscrewing (`envs_mjx.recipes.bottle_cap`, §5.3.1)."""
+    return recipes.bottle_cap(name)
 
   def default_params(self) -> BottleCapParams:
     """The defaults of the module docstring, in jax's default float dtype."""

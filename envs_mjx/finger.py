@@ -85,7 +85,7 @@ centres per dimension has the same spacing π/4 on each and one RBF width (thesi
 ξ = 0.5) means the same everywhere: θ ∈ [0, π/2] rad (scale 1), θ̇ ∈ [−5, 5] rad/s
 (scale 20/π ≈ 6.37; under uniformly random actions, 256 rollouts × 50 steps from the
 start state, |θ̇| at the step ends stayed below 4.6 rad/s, 99.9 % below 4.2 rad/s:
-``scripts/bench_finger.py --velocity-stats``),
+``scripts/bench/bench_finger.py --velocity-stats``),
 P ∈ [100, 300] kPa (scale 400/π ≈ 127 kPa). Observations are not clipped to these
 bounds (they only place the grid).
 
@@ -123,7 +123,7 @@ from jax.typing import ArrayLike
 from mujoco import mjx
 
 from dpp_jax.env import EnvSpec
-from envs_mjx import pam
+from envs_mjx import pam, recipes
 from envs_mjx._checks import check_init_pressure, check_signs, default_float, is_concrete
 from envs_mjx._pam_hand import (
   PAMHandEnv, half_pi_spec, mjx_step, muscle_params, put_mjx, step_times, tendon_muscle_forces, valve_schedule,
@@ -362,6 +362,12 @@ class Finger(PAMHandEnv):
     object.__setattr__(self, "spec", spec)
 
   # Params -------------------------------------------------------------------------------
+
+  recipe_names = recipes.NAMES
+
+  def recipe(self, name: str = recipes.RECOMMENDED):
+    """The settings that learn the finger's reaching (`envs_mjx.recipes.finger`, §4.3.3)."""
+    return recipes.finger(name)
 
   def default_params(self) -> FingerParams:
     """The defaults of the module docstring, in jax's default float dtype."""

@@ -75,6 +75,7 @@ import numpy as np
 from jax.typing import ArrayLike
 
 from dpp_jax.env import EnvSpec
+from envs_mjx import recipes
 
 TorqueSet = Literal["three", "nine"]
 
@@ -212,6 +213,12 @@ class Pendulum:
       obs_high=np.asarray([np.pi, MAX_SPEED]),
     )
     object.__setattr__(self, "spec", spec)
+
+  recipe_names = recipes.NAMES
+
+  def recipe(self, name: str = recipes.RECOMMENDED):
+    """The settings that learn the swing-up (`envs_mjx.recipes.pendulum`, §3.3)."""
+    return recipes.pendulum(name)
 
   def default_params(self) -> PendulumParams:
     """The thesis's constants, in jax's default float dtype (float64 under x64)."""

@@ -86,6 +86,7 @@ from jax.typing import ArrayLike
 from mujoco import mjx
 
 from dpp_jax.env import EnvSpec
+from envs_mjx import recipes
 
 Angles = Literal["relative", "absolute"]
 Kinematics = Literal["mjx", "analytic"]
@@ -342,6 +343,13 @@ class Reacher:
   def mj_model(self) -> mujoco.MjModel:
     """The MuJoCo (C) model of the arm (cached; treat as read-only)."""
     return _mj_model(self.dof, self.angles)
+
+  recipe_names = recipes.NAMES
+
+  def recipe(self, name: str = recipes.RECOMMENDED):
+    """The settings that learn this reacher (`envs_mjx.recipes`): ``"recommended"`` (per n
+    and angle convention) or ``"thesis"`` (§5.2.1)."""
+    return recipes.reacher(self.dof, self.angles, name)
 
   def default_params(self) -> ReacherParams:
     """The thesis's constants, in jax's default float dtype (float64 under x64)."""

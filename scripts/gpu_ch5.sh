@@ -9,7 +9,7 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT" /tmp/ch5
 nvidia-smi -L | tee "$OUT/device.txt"
-run() { timeout "$1" python3 scripts/ch5_study.py dof --kinematics analytic --preset thesis "${@:2}" 2>&1 | tee -a "$OUT/ch5_gpu.txt"; }
+run() { timeout "$1" python3 -m scripts.studies.ch5_study dof --kinematics analytic --preset thesis "${@:2}" 2>&1 | tee -a "$OUT/ch5_gpu.txt"; }
 run "${SMALL_S:-220}" --dofs 2,5,10 --seeds "${SEEDS:-100}" --out /tmp/ch5/small
 run "${BIG_S:-300}" --dofs 40,20 --seeds "${BIG_SEEDS:-20}" --out /tmp/ch5/big
 tar -cf "$OUT/ch5.tar" -C /tmp ch5

@@ -8,10 +8,10 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT" /tmp/ch5
 nvidia-smi -L | tee "$OUT/device.txt"
-run() { timeout "$1" python3 scripts/ch5_study.py "${@:2}" --kinematics analytic --seeds 10 2>&1 | tee -a "$OUT/ch5_grids.txt"; }
+run() { timeout "$1" python3 -m scripts.studies.ch5_study "${@:2}" --kinematics analytic --seeds 10 2>&1 | tee -a "$OUT/ch5_grids.txt"; }
 for preset in default thesis; do
   run 70 eta --dof 5 --preset $preset --out /tmp/ch5/grids_$preset
   run 70 tol --dof 5 --preset $preset --out /tmp/ch5/grids_$preset
 done
-timeout 90 python3 scripts/ch5_study.py dof --dofs 20,40 --algos kdpp --seeds 20 --preset default --kinematics analytic --out /tmp/ch5/big_default 2>&1 | tee -a "$OUT/ch5_grids.txt"
+timeout 90 python3 -m scripts.studies.ch5_study dof --dofs 20,40 --algos kdpp --seeds 20 --preset default --kinematics analytic --out /tmp/ch5/big_default 2>&1 | tee -a "$OUT/ch5_grids.txt"
 tar -cf "$OUT/ch5_grids.tar" -C /tmp ch5

@@ -21,7 +21,7 @@
 #   CAP_TUNED_S=200 bash scripts/gpu_run.sh ch5_20_kdpp bench_pref finger cap_tuned   # issue 2; hand timings
 #   bash scripts/gpu_run.sh ch5_20_rest                         # KLSPE, KLSPI at 20 DOF × 100
 #   SEEDS=50 bash scripts/gpu_run.sh ch5_40_klspi               # then SEED_OFFSET=50; likewise klspe;
-#       python scripts/ch5_study.py merge --inputs A,B --out C joins the halves
+#       python -m scripts.studies.ch5_study merge --inputs A,B --out C joins the halves
 #   bash scripts/gpu_run.sh linear_bench fig4_4                 # chapter 4 at thesis size
 #   LINEAR_DOFS=3,4 bash scripts/gpu_run.sh fig4_6
 #   bash scripts/gpu_run.sh cap                                 # the cap at the thesis's settings
@@ -51,25 +51,25 @@ stage() {  # stage NAME DEFAULT_SECONDS COMMAND...
 
 # SEEDS / SEED_OFFSET split a cell over calls (ch5_study.py merge joins them); the
 # folders are suffixed with the offset so the parts do not overwrite each other.
-CH5=(python3 scripts/ch5_study.py dof --kinematics analytic --preset thesis --seeds "${SEEDS:-100}"
+CH5=(python3 -m scripts.studies.ch5_study dof --kinematics analytic --preset thesis --seeds "${SEEDS:-100}"
      --seed-offset "${SEED_OFFSET:-0}")
 S=_s${SEED_OFFSET:-0}
 
 for s in "$@"; do
   case $s in
     # issue 19: the kernel rows in blocks of 128 filled slots (KernelConfig.column_block) against one block, on the card.
-    column_block) stage column_block 300 python3 scripts/bench.py --dofs 5,40 --batch 100 --iterations 10 \
+    column_block) stage column_block 300 python3 -m scripts.bench.bench --dofs 5,40 --batch 100 --iterations 10 \
                     --kinematics analytic --column-block 0,128 --pref-capacity "" --json /tmp/res/bench_column_block.json ;;
     # issue 19, item 1: the roofline table on the card (FLOPs and bytes per operation against measured ceilings).
-    roofline) stage roofline${ROOF_TAG:-} 300 python3 scripts/roofline.py --dofs "${ROOF_DOFS:-5,20,40}" \
+    roofline) stage roofline${ROOF_TAG:-} 300 python3 -m scripts.bench.roofline --dofs "${ROOF_DOFS:-5,20,40}" \
                 --capacity "${ROOF_C:-1024,4096}" --json /tmp/res/roofline_gpu${ROOF_TAG:-}.json ${ROOF_EXTRA:-} ;;
     # issue 19, item 2: KLSPI's cross term at bf16x3 and TF32 (KernelConfig.cross_precision), error and speed.
-    cross_precision) stage cross_precision 240 python3 scripts/roofline.py --dofs "${ROOF_DOFS:-20,40}" --capacity 4096 \
+    cross_precision) stage cross_precision 240 python3 -m scripts.bench.roofline --dofs "${ROOF_DOFS:-20,40}" --capacity 4096 \
                        --cross-precisions high,default --json /tmp/res/cross_precision.json ;;
     # issue 19: KernelConfig.successor_rows (the next states' kernel rows from the next row) against off, on the card.
-    successor_rows) stage successor_rows 200 python3 scripts/bench.py --dofs "${SUCC_DOFS:-10}" --batch 100 --iterations 10 \
+    successor_rows) stage successor_rows 200 python3 -m scripts.bench.bench --dofs "${SUCC_DOFS:-10}" --batch 100 --iterations 10 \
                       --kinematics analytic --successor-rows 0,1 --pref-capacity "" --json /tmp/res/bench_successor_rows.json ;;
-    bench40) stage bench40 100 python3 scripts/bench.py --dofs 40 --batch 1 --kinematics analytic \
+    bench40) stage bench40 100 python3 -m scripts.bench.bench --dofs 40 --batch 1 --kinematics analytic \
                --pref-states 50000 --pref-capacity 1024,4096 --json /tmp/res/bench_gpu_40.json ;;
     # issue 19, item 4: Fig. 5.2 complete; each cell's 100 runs split into calls that fit the card
     # (sweep.planned_sweep, by XLA's memory estimate), compile and run timed apart, MB per run in each row.
@@ -82,48 +82,48 @@ for s in "$@"; do
     ch5_40_klspi) stage ch5_40_klspi 560 "${CH5[@]}" --dofs 40 --algos klspi --out /tmp/res/ch5_40_klspi$S ;;
     ch5_40_klspe) stage ch5_40_klspe 560 "${CH5[@]}" --dofs 40 --algos klspe --out /tmp/res/ch5_40_klspe$S ;;
     ch5_40_rest) stage ch5_40_rest 480 "${CH5[@]}" --dofs 40 --algos klspe,klspi --out /tmp/res/ch5_40_rest$S ;;
-    bench_pref) stage bench_pref 40 python3 scripts/bench.py --dofs '' --pref-states 50000 --pref-capacity 1024,4096 \
+    bench_pref) stage bench_pref 40 python3 -m scripts.bench.bench --dofs '' --pref-states 50000 --pref-capacity 1024,4096 \
                   --json /tmp/res/bench_gpu_pref.json ;;
-    linear_bench) stage linear_bench 150 python3 scripts/linear_study.py bench --out /tmp/res/linear_bench \
+    linear_bench) stage linear_bench 150 python3 -m scripts.studies.linear_study bench --out /tmp/res/linear_bench \
                     --cases "${LINEAR_CASES:-finger-531441,reacher4-531441,reacher3-19683,pendulum-3600}" ;;
-    fig4_4) stage fig4_4 200 python3 scripts/linear_study.py fig4_4 --out /tmp/res/fig4_4 ;;
-    fig4_6) stage fig4_6 240 python3 scripts/linear_study.py fig4_6 --dofs "${LINEAR_DOFS:-3,4}" --out /tmp/res/fig4_6 ;;
-    finger) stage finger 170 python3 scripts/finger_study.py --solver dual --sequential --out /tmp/res/finger \
+    fig4_4) stage fig4_4 200 python3 -m scripts.studies.linear_study fig4_4 --out /tmp/res/fig4_4 ;;
+    fig4_6) stage fig4_6 240 python3 -m scripts.studies.linear_study fig4_6 --dofs "${LINEAR_DOFS:-3,4}" --out /tmp/res/fig4_6 ;;
+    finger) stage finger 170 python3 -m scripts.studies.finger_study --solver dual --sequential --out /tmp/res/finger \
               --save-checkpoint /tmp/ckpt/finger ;;
-    cap) stage cap 170 python3 scripts/cap_study.py --no-policies --out /tmp/res/cap ;;
+    cap) stage cap 170 python3 -m scripts.studies.cap_study --no-policies --out /tmp/res/cap ;;
     # issue 15, item 4: the cap under the `thesis` reading (lambda = sigma^2) on 10 fresh seeds per variant
-    cap_thesis) stage cap_thesis 300 python3 scripts/cap_study.py --no-policies --preset thesis --reps "${CAP_REPS:-10}" \
+    cap_thesis) stage cap_thesis 300 python3 -m scripts.studies.cap_study --no-policies --preset thesis --reps "${CAP_REPS:-10}" \
                   --seed-offset "${CAP_OFFSET:-100}" --tsne-points 0 --out /tmp/res/cap_thesis${CAP_TAG:-} ${CAP_EXTRA:-} ;;
-    cap_tuned) stage cap_tuned 170 python3 scripts/cap_study.py --no-policies --preset default --eta 10 \
+    cap_tuned) stage cap_tuned 170 python3 -m scripts.studies.cap_study --no-policies --preset default --eta 10 \
                  --eta-explore 10 --state-bandwidth 2 --reps "${CAP_REPS:-5}" --out /tmp/res/cap_tuned ;;
-    deep_bench) stage deep_bench 300 python3 scripts/deep_dpp_study.py bench --dof 40 --batch 1,100 --iterations 2 \
+    deep_bench) stage deep_bench 300 python3 -m scripts.studies.deep_dpp_study bench --dof 40 --batch 1,100 --iterations 2 \
                   --max-run-gb 60 --json /tmp/res/deep_bench_gpu.json ;;  # issue 18: n = 40, 1 and 100 runs beside KDPP
-    deep) stage deep 400 python3 scripts/deep_dpp_study.py compare --dofs "${DEEP_DOFS:-5,10,20,40}" \
+    deep) stage deep 400 python3 -m scripts.studies.deep_dpp_study compare --dofs "${DEEP_DOFS:-5,10,20,40}" \
             --seeds "${DEEP_SEEDS:-10-29}" --out /tmp/res/deep ;;  # docs/deep_dpp.md; needs optax (a wheel in .whl)
     # relative angles: with absolute ones no rollout can succeed from 20 DOF on
     # (envs_mjx.reacher.success_step_bound); 20 and 40 take the preset's I = 10, TOL = 0.05, C = 4096.
-    reading_kdpp) stage reading_kdpp 560 python3 scripts/reading_study.py --algos kdpp \
+    reading_kdpp) stage reading_kdpp 560 python3 -m scripts.studies.reading_study --algos kdpp \
                     --dofs "${READING_DOFS:-10,20,40}" --angles relative --regularizer sigma2 --prior zero \
                     --action-bandwidth "${READING_RHO_A:-3,11.43}" --seeds "${READING_SEEDS:-100}" --seed-offset 100 \
                     --json /tmp/res/reading_kdpp.jsonl --save-metrics /tmp/res/reading_npz ;;
     # A screen on the choosing seeds 0–9: the thesis reading against the default preset's choices.
-    reading_screen) stage reading_screen 280 python3 scripts/reading_study.py --algos kdpp --dofs "${SCREEN_DOFS:-10}" \
+    reading_screen) stage reading_screen 280 python3 -m scripts.studies.reading_study --algos kdpp --dofs "${SCREEN_DOFS:-10}" \
                       --angles relative --regularizer sigma2 --prior zero,mean --eta-explore 0.01,0.03 \
                       --action-bandwidth 1,11.43 --state-bandwidth 0.7,1 --tol 0.05,0.2 --sigma 0.1,0.001 --seeds 10 \
                       --json /tmp/res/reading_screen.jsonl ;;
     # The state kernel's width with TOL (docs/results.md, "The state kernel's width"): choosing seeds
     # 0–9, the thesis reading at 10 DOF with absolute angles; RHO_OFFSET=100 repeats the chosen row fresh.
     # RHO_TAG names the log of one row, so several rows can run in one call (the rows append to one .jsonl).
-    reading_rho_s) stage reading_rho_s${RHO_TAG:-} 560 python3 scripts/reading_study.py --algos kdpp --dofs "${RHO_DOFS:-10}" \
+    reading_rho_s) stage reading_rho_s${RHO_TAG:-} 560 python3 -m scripts.studies.reading_study --algos kdpp --dofs "${RHO_DOFS:-10}" \
                      --angles "${RHO_ANGLES:-absolute}" --regularizer sigma2 --prior zero --action-bandwidth "${RHO_A:-11.43}" \
                      --state-bandwidth "${RHO_S:-0.5,0.7,1}" --tol "${RHO_TOL:-0.025,0.1}" --capacity 4096 \
                      --seeds "${RHO_SEEDS:-10}" --seed-offset "${RHO_OFFSET:-0}" --json /tmp/res/reading_rho_s.jsonl \
                      --save-metrics /tmp/res/reading_rho_s_npz ${RHO_EXTRA:-} ;;
-    reading_baselines) stage reading_baselines 560 python3 scripts/reading_study.py --algos klspi,klspe \
+    reading_baselines) stage reading_baselines 560 python3 -m scripts.studies.reading_study --algos klspi,klspe \
                     --dofs "${READING_DOFS:-10,20,40}" --angles relative --regularizer sigma2 --prior zero \
                     --action-bandwidth 11.43 --seeds 100 --seed-offset 100 --json /tmp/res/reading_baselines.jsonl ;;
-    eaip) stage eaip 120 python3 scripts/bench_eaip.py --queries 1000 --baseline-queries 100 ;;  # dtw-python row only if its wheel is carried
-    render) MUJOCO_GL=egl stage render 40 python3 scripts/render_hand.py --gl egl --task finger \
+    eaip) stage eaip 120 python3 -m scripts.bench.bench_eaip --queries 1000 --baseline-queries 100 ;;  # dtw-python row only if its wheel is carried
+    render) MUJOCO_GL=egl stage render 40 python3 -m scripts.studies.render_hand --gl egl --task finger \
               --checkpoint /tmp/ckpt/finger --out /tmp/res/render ;;
     *) echo "unknown stage $s" | tee -a "$OUT/stages.txt" ;;
   esac

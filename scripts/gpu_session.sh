@@ -14,8 +14,8 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 nvidia-smi -L | tee "$OUT/device.txt"
 python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a "$OUT/device.txt"
-timeout "${BENCH_S:-240}" python3 scripts/bench.py --dofs 2,5,10,20,40 --batch 1,100 --pref-states 50000 --json "$OUT/bench_gpu.json" 2>&1 | tee "$OUT/bench_gpu.txt"
-timeout "${STUDY_S:-200}" python3 scripts/reacher_study.py --dofs 20,40 --seeds 20 --preset "${PRESET:-thesis}" --angles absolute,relative --out /tmp/study 2>&1 | tee "$OUT/study_gpu.txt"
+timeout "${BENCH_S:-240}" python3 -m scripts.bench.bench --dofs 2,5,10,20,40 --batch 1,100 --pref-states 50000 --json "$OUT/bench_gpu.json" 2>&1 | tee "$OUT/bench_gpu.txt"
+timeout "${STUDY_S:-200}" python3 -m scripts.studies.reacher_study --dofs 20,40 --seeds 20 --preset "${PRESET:-thesis}" --angles absolute,relative --out /tmp/study 2>&1 | tee "$OUT/study_gpu.txt"
 tar -cf "$OUT/study.tar" -C /tmp study
-timeout "${TUNE_S:-120}" python3 scripts/tune_kdpp.py ${TUNE_ARGS:---dof 10 --angles absolute --capacity 2048 --iterations 50 --seeds 4 --state-bandwidth 0.5,1,2 --action-bandwidth 0.5,1,2 --eta-explore 0.01,0.03,0.1 --eta 0.01,0.1 --prior zero,mean} --json "$OUT/tune_gpu.jsonl" > "$OUT/tune_gpu.txt" 2>&1
+timeout "${TUNE_S:-120}" python3 -m scripts.studies.tune_kdpp ${TUNE_ARGS:---dof 10 --angles absolute --capacity 2048 --iterations 50 --seeds 4 --state-bandwidth 0.5,1,2 --action-bandwidth 0.5,1,2 --eta-explore 0.01,0.03,0.1 --eta 0.01,0.1 --prior zero,mean} --json "$OUT/tune_gpu.jsonl" > "$OUT/tune_gpu.txt" 2>&1
 head -30 "$OUT/tune_gpu.txt"

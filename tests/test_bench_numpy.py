@@ -1,4 +1,4 @@
-"""scripts/bench_numpy.py's NumPy float64 KDPP fit against the library's fit (float64).
+"""scripts/bench/bench_numpy.py's NumPy float64 KDPP fit against the library's fit (float64).
 
 The reference is written from the equations (eq. 5.8 ALD, eq. 3.17 targets, the ridge
 solve) and calls no library function, so this is an independent check of one iteration
@@ -17,18 +17,15 @@ import envs_mjx
 from dpp_jax.buffer import buffer_add
 from dpp_jax.learners import kdpp
 from dpp_jax.learners.kernel import resize_state
-from dpp_jax.presets import thesis_preset
+from scripts.studies.presets import thesis_preset
 from dpp_jax.train import loop_init, make_loop
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SCRIPT = os.path.join(ROOT, "scripts", "bench_numpy.py")
+MODULE = "scripts.bench.bench_numpy"  # run as python -m MODULE from ROOT
 
 
 def _load():
-  spec = importlib.util.spec_from_file_location("bench_numpy", SCRIPT)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module
+  return importlib.import_module(MODULE)
 
 
 @pytest.fixture(scope="module")

@@ -1,12 +1,12 @@
-"""KDPP on the bottle cap (thesis §5.3.1, Figs. 5.10–5.11): scripts/cap_study.py --small end
+"""KDPP on the bottle cap (thesis §5.3.1, Figs. 5.10–5.11): scripts/studies/cap_study.py --small end
 to end, and its saved policies restored by the library.
 
 One module-scoped run of the script's ``main([--small, --out tmp])`` (both variants, 2
 reps × 2 iterations × 2 rollouts × 8 steps; ~70 s on this 2-core CPU, almost all of it
 tracing and compiling the two MJX programs), then checks of what it wrote: the JSON rows
 and their curve shapes, the dictionary sizes, the figures, and the saved policies restored
-through `dpp_jax.policy_io.restore_policy` with `envs_mjx.hand_tasks.env_from_meta` (the
-recipe of the script's docstring) and rolled out by `dpp_jax.studies.cap.greedy_rollout`.
+through `dpp_jax.policy_io.restore_policy` with `scripts.studies.hand_tasks.env_from_meta` (the
+recipe of the script's docstring) and rolled out by `scripts.studies.cap.greedy_rollout`.
 The t-SNE step needs scikit-learn (the ``test`` extra has it); without it the run skips
 the map and so do its checks.
 """
@@ -23,11 +23,11 @@ import numpy as np
 import pytest
 
 from dpp_jax.policy_io import restore_policy
-from dpp_jax.studies.cap import greedy_rollout
-from envs_mjx.hand_tasks import env_from_meta
+from scripts.studies.cap import greedy_rollout
+from scripts.studies.hand_tasks import env_from_meta
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SCRIPT = os.path.join(ROOT, "scripts", "cap_study.py")
+MODULE = "scripts.studies.cap_study"  # run as python -m MODULE from ROOT
 HAVE_SKLEARN = importlib.util.find_spec("sklearn") is not None
 # The study script on the MJX cap (~220 s, most of it compiling the cap); the env itself is
 # tested in the quick tier (tests/test_bottle_cap.py, tests/test_reacher.py).
@@ -38,7 +38,7 @@ REPS, ITERATIONS, ROLLOUTS, STEPS = 2, 2, 2, 8  # the script's --small sizes
 @pytest.fixture(scope="module")
 def study():
   """The script's namespace (its `main` and `parse_args`), run as a module, not as __main__."""
-  return runpy.run_path(SCRIPT, run_name="cap_study")
+  return runpy.run_module(MODULE, run_name="cap_study")
 
 
 @pytest.fixture(scope="module")

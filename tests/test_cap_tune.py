@@ -1,5 +1,5 @@
-"""The bottle-cap hyperparameter search (scripts/cap_tune.py): the per-config summary of
-`dpp_jax.studies.cap.tune_rows`, and the script refusing bad values before compiling (no
+"""The bottle-cap hyperparameter search (scripts/studies/cap_tune.py): the per-config summary of
+`scripts.studies.cap.tune_rows`, and the script refusing bad values before compiling (no
 simulation: the search itself is a study, docs/results_hand.md). The grid syntax and the
 config × seed sweep are dpp_jax.sweep's (tests/test_sweep.py)."""
 
@@ -10,14 +10,14 @@ import sys
 import numpy as np
 import pytest
 
-from dpp_jax.studies.cap import cumulative_rotation, rotation_degrees, tune_rows
+from scripts.studies.cap import cumulative_rotation, rotation_degrees, tune_rows
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SCRIPT = os.path.join(ROOT, "scripts", "cap_tune.py")
+MODULE = "scripts.studies.cap_tune"  # run as python -m MODULE from ROOT
 
 
 def test_out_of_range_values_are_refused_by_the_parser_before_compiling():
-  proc = subprocess.run([sys.executable, SCRIPT, "--grid", "sigma=-1"], capture_output=True, text=True, timeout=300,
+  proc = subprocess.run([sys.executable, "-m", MODULE, "--grid", "sigma=-1"], capture_output=True, text=True, timeout=300,
                         cwd=ROOT)
   assert proc.returncode == 2 and "sigma" in proc.stderr, proc.stderr[-2000:]
   assert "compiled" not in proc.stdout
@@ -45,8 +45,8 @@ def test_the_cap_rotation_is_read_from_the_telescoping_rewards():
 def test_the_thesis_reading_keeps_the_caps_own_action_width():
   """ρ_a = 1/0.0875 is the reacher's radian increments; on the cap's valve commands the
   `thesis` reading keeps ρ_a = 1 and changes the ridge only."""
-  from dpp_jax.presets import RAW_RADIAN_ACTION_BANDWIDTH, get_preset
-  from dpp_jax.studies.cap import learner_settings, study_hparams
+  from scripts.studies.presets import RAW_RADIAN_ACTION_BANDWIDTH, get_preset
+  from scripts.studies.cap import learner_settings, study_hparams
   from dpp_jax.train import TrainConfig
 
   assert get_preset("thesis", 20).hparams.action_bandwidth == pytest.approx(RAW_RADIAN_ACTION_BANDWIDTH)

@@ -228,7 +228,7 @@ def test_resuming_into_an_out_with_metrics_needs_overwrite(checkpointed, capsys)
 def test_keeping_options_and_the_reading_flags_reach_the_run(tmp_path, capsys):
   out = tmp_path / "run"
   code = cli.main([
-    "--dof", "2", "--angles", "absolute", "--kinematics", "analytic", "--preset", "thesis", "--iterations", "3",
+    "--dof", "2", "--angles", "absolute", "--kinematics", "analytic", "--recipe", "thesis", "--iterations", "3",
     "--rollouts", "2", "--steps", "10", "--seeds", "2", "--capacity", "64", "--keep-best", "--stop-at-success",
     "--ridge-centre", "previous", "--out", str(out),
   ])
@@ -236,7 +236,7 @@ def test_keeping_options_and_the_reading_flags_reach_the_run(tmp_path, capsys):
   assert "best-policy snapshot" in capsys.readouterr().out
   summary = json.loads((out / "summary.json").read_text())
   assert summary["train_config"]["keep_best"] and summary["train_config"]["stop_at_success"]
-  assert summary["learner_config"]["regularizer"] == "sigma2"  # the thesis preset's reading
+  assert summary["learner_config"]["regularizer"] == "sigma2"  # the thesis recipe's reading
   assert summary["learner_config"]["ridge_centre"] == "previous"
   with open(out / "metrics.csv") as f:
     rows = list(csv.DictReader(f))
@@ -256,20 +256,7 @@ def test_x64_runs_in_float64_for_that_call_only(tmp_path, capsys):
   assert cli.main([*common, "--out", str(tmp_path / "f32")]) == 0
   f64, f32 = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("f64", "f32"))
   assert (f64["dtype"], f32["dtype"]) == ("float64", "float32")
-  assert "float64 learned more" not in capsys.readouterr().err  # the note is for n >= 10 in float32
-
-
-def test_float32_kernel_runs_from_10_dof_get_the_precision_note():
-  import argparse
-
-  def note(dof, algo="kdpp", x64=False):
-    run = cli._Run(None, None, None, None, type("L", (), {"name": algo})())
-    args = argparse.Namespace(env="reacher", dof=dof)
-    with jax.enable_x64(x64):
-      return cli._precision_note(args, run)
-
-  assert "--x64" in note(10) and "--x64" in note(40, "klspi")
-  assert note(5) is None and note(10, x64=True) is None and note(10, "sadpp") is None
+  assert "chosen in float64" not in capsys.readouterr().err  # the note is for float64 recipes run in float32
 
 
 def test_kernel_flags_are_refused_for_other_learners(capsys):

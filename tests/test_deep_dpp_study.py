@@ -1,4 +1,4 @@
-"""scripts/deep_dpp_study.py end to end at a tiny size: what the GPU `deep` stage and the
+"""scripts/studies/deep_dpp_study.py end to end at a tiny size: what the GPU `deep` stage and the
 bench rows of docs/deep_dpp.md run."""
 
 import json
@@ -9,11 +9,11 @@ import sys
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SCRIPT = os.path.join(ROOT, "scripts", "deep_dpp_study.py")
+MODULE = "scripts.studies.deep_dpp_study"  # run as python -m MODULE from ROOT
 
 
 def _run(*args):
-  proc = subprocess.run([sys.executable, SCRIPT, *args], capture_output=True, text=True, timeout=900, cwd=ROOT)
+  proc = subprocess.run([sys.executable, "-m", MODULE, *args], capture_output=True, text=True, timeout=900, cwd=ROOT)
   assert proc.returncode == 0, proc.stderr[-3000:]
   return proc.stdout
 

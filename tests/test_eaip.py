@@ -8,7 +8,8 @@ import jax
 import jax.numpy as jnp
 
 import dpp_jax.eaip as E
-from dpp_jax.eaip import api, dmp, dtw, ip, study, toy
+from dpp_jax.eaip import api, dmp, dtw, ip
+from scripts.studies.eaip import study, toy
 
 mp_dmp = pytest.importorskip("movement_primitives.dmp._dmp")
 mp_ft = pytest.importorskip("movement_primitives.dmp._forcing_term")

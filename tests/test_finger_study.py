@@ -1,5 +1,5 @@
-"""scripts/finger_study.py at a tiny size (full SADPP, exact dual, on the hand's 3^12 grid), and
-`dpp_jax.studies.finger.merge_summaries` (the --merge of parts run apart)."""
+"""scripts/studies/finger_study.py at a tiny size (full SADPP, exact dual, on the hand's 3^12 grid), and
+`scripts.studies.finger.merge_summaries` (the --merge of parts run apart)."""
 
 import json
 import os
@@ -9,15 +9,15 @@ import sys
 import numpy as np
 import pytest
 
-from dpp_jax.studies.finger import convergence, merge_summaries
+from scripts.studies.finger import convergence, merge_summaries
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SCRIPT = os.path.join(ROOT, "scripts", "finger_study.py")
+MODULE = "scripts.studies.finger_study"  # run as python -m MODULE from ROOT
 TINY = ("--reps", "2", "--iterations", "2", "--rollouts", "2", "--steps", "4", "--proxy-nearest", "3")
 
 
 def run(*args):
-  return subprocess.run([sys.executable, SCRIPT, *args], capture_output=True, text=True, timeout=600, cwd=ROOT)
+  return subprocess.run([sys.executable, "-m", MODULE, *args], capture_output=True, text=True, timeout=600, cwd=ROOT)
 
 
 @pytest.mark.slow  # ~100 s; the dual on the thesis's 531 441-RBF grid: tests/test_linear.py

@@ -183,7 +183,7 @@ def test_host_loop_on_mujoco_c_learns_like_the_jax_reacher():
   cfg = TrainConfig(iterations=10, rollouts=4, steps=50)
   jax_env = Reacher(dof=2, angles="absolute", kinematics="analytic")
   learner = kdpp(jax_env.spec, capacity=256)
-  hp = HParams()  # the library's default preset values
+  hp = HParams()  # the neutral start
   key = jax.random.PRNGKey(0)
   ref_state, ref = jax.jit(make_trainer(jax_env, learner, cfg).train)(key, hp.as_arrays())
   host = make_host_trainer(MujocoReacherHostEnv(dof=2, angles="absolute"), learner, cfg)

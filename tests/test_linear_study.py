@@ -1,6 +1,6 @@
-"""The thesis's chapters 3–4 studies (scripts/linear_study.py, Figs. 3.2–3.4, 4.4–4.9):
+"""The thesis's chapters 3–4 studies (scripts/studies/linear_study.py, Figs. 3.2–3.4, 4.4–4.9):
 every invalid setting refused before anything compiles (the script's `main` with the
-library's runners replaced), the named RBF-grid learners (`dpp_jax.rbf_learners`), and
+library's runners replaced), the named RBF-grid learners (`scripts.studies.rbf_learners`), and
 the small version of the §3.3 study end to end (what CI runs)."""
 
 import json
@@ -11,24 +11,24 @@ import sys
 
 import pytest
 
-from dpp_jax.rbf_learners import active_capacity, parse_algos
-from dpp_jax.studies import linear
+from scripts.studies.rbf_learners import active_capacity, parse_algos
+from scripts.studies import linear
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SCRIPT = os.path.join(ROOT, "scripts", "linear_study.py")
+MODULE = "scripts.studies.linear_study"  # run as python -m MODULE from ROOT
 
 
 @pytest.fixture
 def no_compile(monkeypatch):
   """The script's `main`, failing the test if a study gets as far as running (compiling)
-  a sweep or a benchmark (`dpp_jax.studies.linear.run_reps`, `bench_one`)."""
+  a sweep or a benchmark (`scripts.studies.linear.run_reps`, `bench_one`)."""
 
   def refuse(*args, **kwargs):
     raise AssertionError("a sweep was compiled before the invalid setting was reported")
 
   monkeypatch.setattr(linear, "run_reps", refuse)
   monkeypatch.setattr(linear, "bench_one", refuse)
-  return runpy.run_path(SCRIPT, run_name="linear_study")["main"]
+  return runpy.run_module(MODULE, run_name="linear_study")["main"]
 
 
 @pytest.mark.parametrize("argv, match", [
@@ -65,7 +65,7 @@ def test_fig3_2_small_runs(tmp_path):
   """`linear_study.py fig3_2 --small` end to end: one row per (algorithm, rollout length),
   the curves, the value and policy maps of Figs. 3.3–3.4."""
   out = tmp_path / "linear"
-  proc = subprocess.run([sys.executable, SCRIPT, "fig3_2", "--small", "--out", str(out)], capture_output=True,
+  proc = subprocess.run([sys.executable, "-m", MODULE, "fig3_2", "--small", "--out", str(out)], capture_output=True,
                         text=True, timeout=300, cwd=ROOT)
   assert proc.returncode == 0, proc.stderr[-3000:]
   rows = json.loads((out / "fig3_2.json").read_text())

@@ -1,5 +1,5 @@
 """dpp_jax.policy_io: a learned policy saved and restored (one run, a sweep's run), and
-dpp_jax.evaluation's greedy rollouts of it, on the pure-JAX line world (no MuJoCo)."""
+scripts.studies.evaluation's greedy rollouts of it, on the pure-JAX line world (no MuJoCo)."""
 
 import dataclasses
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from dpp_jax.checkpoint import CheckpointMismatchError
-from dpp_jax.evaluation import greedy_trajectory, record_episode
+from scripts.studies.evaluation import greedy_trajectory, record_episode
 from dpp_jax.hparams import HParams
 from dpp_jax.learners import kdpp
 from dpp_jax.policy_io import learner_from_meta, restore_policy, runs_in_meta, save_policy

@@ -21,7 +21,7 @@ import pytest
 from dpp_jax import checkpoint as ck
 from dpp_jax.buffer import (Buffer, Transitions, batch_valid_mask, buffer_add, buffer_init, buffer_replace,
                             buffer_valid_mask, masked_mean, newest_rows)
-from dpp_jax.evaluation import make_replay_fits
+from scripts.studies.evaluation import make_replay_fits
 from dpp_jax.features import rbf_grid
 from dpp_jax.hparams import HParams
 from dpp_jax.host import make_host_trainer

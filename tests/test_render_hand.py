@@ -1,5 +1,5 @@
-"""Headless frames of the finger and bottle-cap tasks: scripts/render_hand.py end to end and
-`envs_mjx.render` (the render model, the policy restored from a checkpoint).
+"""Headless frames of the finger and bottle-cap tasks: scripts/studies/render_hand.py end to end and
+`scripts.studies.render` (the render model, the policy restored from a checkpoint).
 
 MuJoCo picks its OpenGL backend from MUJOCO_GL when it is first imported, and this test
 process may import mujoco (other test modules do) before any choice could be made here,
@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SCRIPT = os.path.join(ROOT, "scripts", "render_hand.py")
+MODULE = "scripts.studies.render_hand"  # run as python -m MODULE from ROOT
 BACKENDS = [os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else ["osmesa", "egl"]
 TINY = ("--width", "64", "--height", "48", "--steps", "3", "--strip-frames", "3")
 
@@ -28,15 +28,15 @@ TINY = ("--width", "64", "--height", "48", "--steps", "3", "--strip-frames", "3"
 def run_script(backend, *args, timeout=180):
   env = dict(os.environ, MUJOCO_GL=backend)
   env.pop("PYOPENGL_PLATFORM", None)  # the script sets it for the backend
-  return subprocess.run([sys.executable, SCRIPT, *args], capture_output=True, text=True, env=env, timeout=timeout,
+  return subprocess.run([sys.executable, "-m", MODULE, *args], capture_output=True, text=True, env=env, timeout=timeout,
                         cwd=ROOT)
 
 
 def import_render():
-  """envs_mjx.render (it imports mujoco: skips where mujoco does not import with this
+  """scripts.studies.render (it imports mujoco: skips where mujoco does not import with this
   process's MUJOCO_GL)."""
   try:
-    from envs_mjx import render
+    from scripts.studies import render
   except Exception as e:  # noqa: BLE001 -- MUJOCO_GL=osmesa without libOSMesa: AttributeError from PyOpenGL
     pytest.skip(f"mujoco does not import with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: {type(e).__name__}: {e}")
   return render
@@ -108,7 +108,7 @@ def test_render_model_keeps_the_env_kinematics():
   render = import_render()
   import mujoco
 
-  from envs_mjx.hand_tasks import TASKS, task_env
+  from scripts.studies.hand_tasks import TASKS, task_env
 
   rng = np.random.default_rng(0)
   for task in TASKS:
@@ -124,7 +124,7 @@ def test_render_model_keeps_the_env_kinematics():
 
 
 def test_checkpoint_policy_picks_a_run_of_its_task(tmp_path):
-  """No GL: `envs_mjx.render.checkpoint_policy` restores run 1 of a batched finger
+  """No GL: `scripts.studies.render.checkpoint_policy` restores run 1 of a batched finger
   checkpoint (through `dpp_jax.policy_io.restore_policy`) and refuses the other task."""
   render = import_render()
   ck = tmp_path / "ck"

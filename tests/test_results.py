@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from dpp_jax.results import band_curves, device_name, plot_band_panels, summarise_runs
+from scripts.studies.tables import band_curves, device_name, plot_band_panels, summarise_runs
 
 
 def test_band_curves_match_numpy_percentiles_and_skip_nan():
@@ -43,7 +43,7 @@ def test_device_name_names_the_platform():
 
 
 def test_retention_diagnostics_by_hand():
-  from dpp_jax.results import retention_diagnostics
+  from scripts.studies.tables import retention_diagnostics
 
   success = np.array([[0, 1, 1, 0, 0], [0, 0, 0, 0, 0], [1, 0, 1, 1, 1]], bool)
   reward = np.array([[-9, -.5, -.5, -3, -40], [-9] * 5, [-.1, -2, -.2, -.3, -.4]], float)
@@ -57,7 +57,7 @@ def test_retention_diagnostics_by_hand():
 
 
 def test_final_cycle_finds_the_period_a_greedy_rollout_ends_in():
-  from dpp_jax.results import final_cycle
+  from scripts.studies.tables import final_cycle
 
   walk = np.arange(10.0)[:, None] * np.array([[1.0, 0.0]])  # a straight path: no cycle
   assert final_cycle(walk) == 0

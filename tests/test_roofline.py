@@ -1,4 +1,4 @@
-"""scripts/roofline.py end to end at a tiny size: every row is written, with finite times
+"""scripts/bench/roofline.py end to end at a tiny size: every row is written, with finite times
 and a model that counts something (its crash on the GPU in session 17 was found by the
 device call, not by CI)."""
 
@@ -9,14 +9,11 @@ import os
 import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SCRIPT = os.path.join(ROOT, "scripts", "roofline.py")
+MODULE = "scripts.bench.roofline"  # run as python -m MODULE from ROOT
 
 
 def test_roofline_writes_every_row(tmp_path):
-  spec = importlib.util.spec_from_file_location("roofline", SCRIPT)
-  module = importlib.util.module_from_spec(spec)
-  sys.modules["roofline"] = module  # its dataclasses look their module up
-  spec.loader.exec_module(module)
+  module = importlib.import_module(MODULE)
   out = tmp_path / "roofline.json"
   module.main(["--dofs", "2", "--capacity", "64", "--samples", "400", "--repeats", "1", "--max-seconds", "0.2",
                "--cross-precisions", "high", "--json", str(out)])

@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SCRIPT = os.path.join(ROOT, "scripts", "ch5_study.py")
+MODULE = "scripts.studies.ch5_study"  # run as python -m MODULE from ROOT
 
 
 def run_study(tmp_path, *args):
   out = tmp_path / "ch5"
-  cmd = [sys.executable, SCRIPT, *args, "--small", "--kinematics", "analytic", "--iterations", "3", "--seeds", "2",
+  cmd = [sys.executable, "-m", MODULE, *args, "--small", "--kinematics", "analytic", "--iterations", "3", "--seeds", "2",
          "--out", str(out)]
   proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
   assert proc.returncode == 0, proc.stderr[-3000:]
@@ -80,18 +80,18 @@ def test_dof_study_merges_disjoint_seed_ranges(dof_study, tmp_path):
   recomputed from the runs; the KLSPI/KLSPE cells, in one part only, pass through."""
 
   def dof(out, seeds, offset):
-    cmd = [sys.executable, SCRIPT, "dof", "--small", "--dofs", "2", "--algos", "kdpp", "--kinematics", "analytic",
+    cmd = [sys.executable, "-m", MODULE, "dof", "--small", "--dofs", "2", "--algos", "kdpp", "--kinematics", "analytic",
            "--iterations", "3", "--seeds", str(seeds), "--seed-offset", str(offset), "--out", str(out)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
 
   a, b, merged = dof_study[0], tmp_path / "b", tmp_path / "ab"
   dof(b, 1, 2)
-  merge = [sys.executable, SCRIPT, "merge", "--inputs", f"{b},{a}", "--out", str(merged)]
+  merge = [sys.executable, "-m", MODULE, "merge", "--inputs", f"{b},{a}", "--out", str(merged)]
   proc = subprocess.run(merge, capture_output=True, text=True, timeout=600, cwd=ROOT)
   assert proc.returncode == 0, proc.stderr[-3000:]
 
-  from dpp_jax.results import summarise_runs
+  from scripts.studies.tables import summarise_runs
 
   row, *others = json.loads((merged / "dof.json").read_text())
   assert [r["algo"] for r in others] == ["klspi", "klspe"] and all(r["runs"] == 2 for r in others)
@@ -107,6 +107,6 @@ def test_dof_study_merges_disjoint_seed_ranges(dof_study, tmp_path):
   assert row["seconds"] == pytest.approx(sum(p["seconds"] for p in parts))
   assert (merged / "fig5_2_reward_thesis_relative.png").stat().st_size > 1000
 
-  same = subprocess.run([sys.executable, SCRIPT, "merge", "--inputs", f"{a},{a}", "--out", str(tmp_path / "aa")],
+  same = subprocess.run([sys.executable, "-m", MODULE, "merge", "--inputs", f"{a},{a}", "--out", str(tmp_path / "aa")],
                         capture_output=True, text=True, timeout=600, cwd=ROOT)
   assert same.returncode != 0 and "share seeds" in same.stderr

@@ -7,8 +7,8 @@ grows with the reused sample count, so seconds/iteration is the run's average).
 A second table compares Ψ(s, every action) by the state×action factorisation
 (k_s(S, D_s)·(α ⊙ k_a(D_a, A))) against the naive evaluation on all (s, a) pairs.
 
-  python scripts/bench.py --dofs 2,5,10 --batch 1,100 --iterations 50
-  python scripts/bench.py --dofs 20,40 --batch 1,100 --json docs/bench_gpu.json   # on a GPU
+  python -m scripts.bench.bench --dofs 2,5,10 --batch 1,100 --iterations 50
+  python -m scripts.bench.bench --dofs 20,40 --batch 1,100 --json docs/bench_gpu.json   # on a GPU
 """
 
 from __future__ import annotations
@@ -29,10 +29,10 @@ import numpy as np  # noqa: E402
 import envs_mjx  # noqa: E402
 from dpp_jax.kernels import HIGHEST, gaussian_kernel_matrix  # noqa: E402
 from dpp_jax.learners import kdpp  # noqa: E402
-from dpp_jax.presets import thesis_preset  # noqa: E402
+from scripts.studies.presets import thesis_preset  # noqa: E402
 from dpp_jax.sweep import make_sweep, timed_sweep  # noqa: E402
 from dpp_jax.train import make_train  # noqa: E402
-from dpp_jax.results import device_name  # noqa: E402
+from scripts.studies.tables import device_name  # noqa: E402
 import dataclasses  # noqa: E402
 
 

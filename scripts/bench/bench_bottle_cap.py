@@ -6,8 +6,8 @@ One env step is one 0.25 s valve action = 125 physics substeps (12 muscle forces
 actions, and prints the compile time and the steady-state rate (best of --repeats calls
 after the compile). No learning is run.
 
-  python scripts/bench_bottle_cap.py                    # batch 1 and 256
-  python scripts/bench_bottle_cap.py --batch 1,64 --steps 4
+  python -m scripts.bench.bench_bottle_cap                    # batch 1 and 256
+  python -m scripts.bench.bench_bottle_cap --batch 1,64 --steps 4
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import envs_mjx  # noqa: E402
-from dpp_jax.evaluation import random_rollouts  # noqa: E402
-from dpp_jax.results import device_name  # noqa: E402
+from scripts.studies.evaluation import random_rollouts  # noqa: E402
+from scripts.studies.tables import device_name  # noqa: E402
 
 
 def main(argv=None):

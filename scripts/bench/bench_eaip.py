@@ -1,6 +1,6 @@
 """Throughput of EaIP phase estimation (A.5) and prediction (A.14) for many partial observations.
 
-  python scripts/bench_eaip.py --queries 1000
+  python -m scripts.bench.bench_eaip --queries 1000
 
 One jitted call handles all queries (random observed lengths of the toy task's X, 500-step
 reference); the baseline is dtw-python's open-end DTW (symmetric2, the same alignment),
@@ -16,7 +16,7 @@ import jax
 import numpy as np
 
 import dpp_jax.eaip as eaip
-from dpp_jax.eaip import toy
+from scripts.studies.eaip import toy
 
 
 def _best(fn, reps):

@@ -7,9 +7,9 @@ rate (best of --repeats calls after the compile). For reference the last rows ti
 MuJoCo C's `mj_step` on the same model from Python, open loop (ctrl given) and closed
 loop (the PAM law in float64 NumPy each substep, as the tests' reference does).
 
-  python scripts/bench_finger.py                         # batch 1 and 1024 on this machine
-  python scripts/bench_finger.py --batch 1,64,1024 --json /tmp/bench_finger.json
-  python scripts/bench_finger.py --velocity-stats        # |θ̇| under random actions
+  python -m scripts.bench.bench_finger                         # batch 1 and 1024 on this machine
+  python -m scripts.bench.bench_finger --batch 1,64,1024 --json /tmp/bench_finger.json
+  python -m scripts.bench.bench_finger --velocity-stats        # |θ̇| under random actions
 """
 
 from __future__ import annotations
@@ -28,8 +28,8 @@ import numpy as np  # noqa: E402
 
 import envs_mjx  # noqa: E402
 from envs_mjx import finger as finger_module  # noqa: E402
-from dpp_jax.evaluation import random_rollouts  # noqa: E402
-from dpp_jax.results import device_name  # noqa: E402
+from scripts.studies.evaluation import random_rollouts  # noqa: E402
+from scripts.studies.tables import device_name  # noqa: E402
 
 
 def bench_mjx(env, batch: int, steps: int, repeats: int) -> dict:

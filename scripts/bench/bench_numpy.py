@@ -26,7 +26,7 @@ fit timed in (a). NumPy gets every core for its BLAS (`threadpoolctl`: `configur
 sets OPENBLAS_NUM_THREADS=1 for jaxlib's LAPACK, which would leave NumPy on one thread),
 during its own calls only.
 
-  nice -n 5 python scripts/bench_numpy.py --dofs 5,10 --iterations 10 --json /tmp/bench_numpy.json
+  nice -n 5 python -m scripts.bench.bench_numpy --dofs 5,10 --iterations 10 --json /tmp/bench_numpy.json
 """
 
 from __future__ import annotations
@@ -233,7 +233,7 @@ def bench_dof(dof: int, iterations: int, repeats: int, psi_states: int, kinemati
 
   from dpp_jax.buffer import buffer_add
   from dpp_jax.learners import kdpp
-  from dpp_jax.presets import thesis_preset
+  from scripts.studies.presets import thesis_preset
   from dpp_jax.train import loop_init, loop_run, make_loop
 
   preset = thesis_preset(dof)
@@ -408,7 +408,7 @@ def main(argv=None):
                  "None: two batches per chunk on the CPU)")
   p.add_argument("--json", help="write the rows here")
   args = p.parse_args(argv)
-  from dpp_jax.results import device_name
+  from scripts.studies.tables import device_name
 
   device = device_name()
   print(f"device: {device}; jax {jax.__version__}; numpy {np.__version__}; NumPy BLAS threads {args.numpy_threads}")

@@ -37,8 +37,8 @@ written once and read once (the ALD loop's Z [C, B] once per accepted point only
 exceeds the last-level cache). floor = max(FLOP / matmul peak, bytes / copy bandwidth). The
 extra column "exp floor s" is the exp count at the measured exp rate.
 
-  python scripts/roofline.py --json /tmp/roofline.json
-  python scripts/roofline.py --dofs 5 --capacity 1024 --samples 5000
+  python -m scripts.bench.roofline --json /tmp/roofline.json
+  python -m scripts.bench.roofline --dofs 5 --capacity 1024 --samples 5000
 """
 
 from __future__ import annotations
@@ -62,8 +62,8 @@ from dpp_jax import solvers  # noqa: E402
 from dpp_jax.buffer import Buffer, Transitions  # noqa: E402
 from dpp_jax.dictionary import KernelDictionary, dictionary_gram  # noqa: E402
 from dpp_jax.learners import kernel  # noqa: E402
-from dpp_jax.presets import thesis_preset  # noqa: E402
-from dpp_jax.results import device_name  # noqa: E402
+from scripts.studies.presets import thesis_preset  # noqa: E402
+from scripts.studies.tables import device_name  # noqa: E402
 
 F32 = 4
 LEARNERS = {"KDPP": ("dpp", "one_shot"), "KLSPI": ("greedy", "one_shot"), "KLSPE": ("greedy", "iterative")}

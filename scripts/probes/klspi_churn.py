@@ -6,7 +6,7 @@ previous iteration (kernel values between fixed points never change), so the sha
 samples whose greedy action changed bounds what an incremental cross term would save
 (docs/benchmarks.md, "KLSPI's cross term"). One run, iteration by iteration:
 
-  python scripts/klspi_churn.py --dof 5 --iterations 15
+  python -m scripts.probes.klspi_churn --dof 5 --iterations 15
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 
 import envs_mjx  # noqa: E402
 from dpp_jax.learners import make_learner  # noqa: E402
-from dpp_jax.presets import get_preset  # noqa: E402
+from scripts.studies.presets import get_preset  # noqa: E402
 from dpp_jax.train import loop_init, loop_iteration, make_loop  # noqa: E402
 
 

@@ -1,13 +1,13 @@
 """Where the greedy test of a trained KDPP run ends: the cycle it falls into and where.
 
 Trains `--seeds` runs of the reacher under a reading (one vmapped program, the options of
-scripts/reading_study.py), replays each run's final greedy test and prints, per run,
+scripts/studies/reading_study.py), replays each run's final greedy test and prints, per run,
 success ever and at the last iteration, the period of the cycle the test ends in
 (`results.final_cycle`: 1 standing still, 2 a move and its reverse), its last reward and
 the actions it uses; then the share of final tests, succeeding or not, that end in each
 period (docs/results.md, "Why the greedy policy loses a success").
 
-  python scripts/retention_probe.py --dof 2 --angles absolute --seeds 20
+  python -m scripts.probes.retention_probe --dof 2 --angles absolute --seeds 20
 """
 
 from __future__ import annotations
@@ -24,8 +24,8 @@ import numpy as np  # noqa: E402
 
 import envs_mjx  # noqa: E402
 from dpp_jax.learners import make_learner  # noqa: E402
-from dpp_jax.presets import get_preset  # noqa: E402
-from dpp_jax.results import final_cycle  # noqa: E402
+from scripts.studies.presets import get_preset  # noqa: E402
+from scripts.studies.tables import final_cycle  # noqa: E402
 from dpp_jax.sweep import make_sweep, run_sweep  # noqa: E402
 from dpp_jax.train import make_loop, make_train, rollout, test_score  # noqa: E402
 

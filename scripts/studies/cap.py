@@ -1,7 +1,7 @@
 """KDPP on the two-finger bottle cap (thesis §5.3.1, Figs. 5.10–5.11): the study's pieces.
 
-`scripts/cap_study.py` builds the variants' environments (`envs_mjx.hand_tasks`) and
-calls these; `scripts/cap_tune.py` uses `tune_rows` and the rotation helpers.
+`scripts/studies/cap_study.py` builds the variants' environments (`scripts.studies.hand_tasks`) and
+calls these; `scripts/studies/cap_tune.py` uses `tune_rows` and the rotation helpers.
 
   Variant / make_variant     one arm of the study: env, params, learner, trainer, seeds' sweep
   study_programs             every program of the study, compiled ahead of time and timed
@@ -27,11 +27,11 @@ from typing import Any, Callable, NamedTuple
 import jax
 import numpy as np
 
-from dpp_jax.evaluation import make_policy_rollouts, make_replay_fits, state_values
+from scripts.studies.evaluation import make_policy_rollouts, make_replay_fits, state_values
 from dpp_jax.hparams import HParams
 from dpp_jax.policy_io import Policy, save_policy
-from dpp_jax.presets import get_preset
-from dpp_jax.results import mean_std, pyplot
+from scripts.studies.presets import get_preset
+from scripts.studies.tables import mean_std, pyplot
 from dpp_jax.sweep import Program, compile_programs, make_sweep, select_run
 from dpp_jax.train import TrainConfig, make_trainer
 

@@ -15,8 +15,8 @@ high-dimensional row (n ≥ 20: I = 10 rollouts, TOL = 0.05; γ = 0.95, σ = 0.1
 per iteration ("10×50 samples"), 10 iterations, 5 repetitions with touch and 5 without.
 Each variant's repetitions are ONE ``jax.jit(jax.vmap(train))`` call over seeds
 (`dpp_jax.sweep.make_sweep`), compiled ahead of time so that compilation and the run are
-timed apart. The study's pieces are `dpp_jax.studies.cap`; this script builds the
-variants' envs (`envs_mjx.hand_tasks`), runs them and prints.
+timed apart. The study's pieces are `scripts.studies.cap`; this script builds the
+variants' envs (`scripts.studies.hand_tasks`), runs them and prints.
 
 Dictionary capacity: by default C = T·I·J (5000), the number of samples a run collects,
 so the dictionary can never fill (the ALD test admits at most one entry per sample) and
@@ -34,7 +34,7 @@ Reported per variant (`<out>/cap_study.json`, a table on stdout):
   - the dictionary size per iteration (thesis 2493.8 at iteration 10);
   - compile and run seconds of the vmapped call, seconds per iteration, and the
     learning computation alone: the T fits of repetition 0 replayed on its final sample
-    buffer (`dpp_jax.evaluation.make_replay_fits`), unbatched, without the simulation — the analogue of the
+    buffer (`scripts.studies.evaluation.make_replay_fits`), unbatched, without the simulation — the analogue of the
     thesis's "entire computation time was 62.8 seconds" (the real hand's rollouts are not
     computation);
   - Fig. 5.11: a t-SNE map (scikit-learn) of the 32-D states of repetition 0's learning
@@ -52,8 +52,8 @@ Saved policies. Repetition 0's final `TrainState` of each variant is a
 learned policy:
 
     from dpp_jax.policy_io import restore_policy
-    from dpp_jax.studies.cap import greedy_rollout
-    from envs_mjx.hand_tasks import env_from_meta
+    from scripts.studies.cap import greedy_rollout
+    from scripts.studies.hand_tasks import env_from_meta
     policy = restore_policy("docs/results/hand/cap/policy_touch", env_from_meta)
     traj = greedy_rollout(policy)          # obs [J+1, d_s], action [J], reward [J], rotation_deg [J+1]
     # or one action by hand:
@@ -62,15 +62,15 @@ learned policy:
     action = jnp.argmax(policy.learner.preferences(policy.learner_state, policy.hparams, obs))   # of 625
 
 `restore_policy` rebuilds the learner, `TrainConfig` and hyperparameters from the saved
-meta and checks them against it before reading any array (`envs_mjx.hand_tasks.env_from_meta`
+meta and checks them against it before reading any array (`scripts.studies.hand_tasks.env_from_meta`
 rebuilds the cap env with the saved touch variant and scales).
 
 The checkpoint holds the whole TrainState (the sample buffer, the [C, C] Gram matrix and
 Cholesky factor included: 0.14 GB on disk at C = 5000), so a run can also be continued.
 
-  python scripts/cap_study.py --small                         # CI size: ~70 s on 2 CPU cores
-  python scripts/cap_study.py --out docs/results/hand/cap     # thesis size (5 + 5 reps): 20 min on 2 CPU cores
-  python scripts/cap_study.py --reps 20 --out runs/cap_gpu    # GPU-sized: more seeds per vmapped call
+  python -m scripts.studies.cap_study --small                         # CI size: ~70 s on 2 CPU cores
+  python -m scripts.studies.cap_study --out docs/results/hand/cap     # thesis size (5 + 5 reps): 20 min on 2 CPU cores
+  python -m scripts.studies.cap_study --reps 20 --out runs/cap_gpu    # GPU-sized: more seeds per vmapped call
 """
 
 from __future__ import annotations
@@ -87,10 +87,10 @@ import jax  # noqa: E402
 
 from dpp_jax.env import StepOnce  # noqa: E402
 from dpp_jax.learners import kdpp  # noqa: E402
-from dpp_jax.results import device_name, write_json  # noqa: E402
-from dpp_jax.studies import cap  # noqa: E402
+from scripts.studies.tables import device_name, write_json  # noqa: E402
+from scripts.studies import cap  # noqa: E402
 from dpp_jax.train import TrainConfig  # noqa: E402
-from envs_mjx.hand_tasks import CAP_VARIANTS, cap_params, task_env  # noqa: E402
+from scripts.studies.hand_tasks import CAP_VARIANTS, cap_params, task_env  # noqa: E402
 
 DEFAULTS = dict(reps=5, iterations=10, rollouts=10, steps=50, capacity=None, tsne_points=2000)
 SMALL = dict(reps=2, iterations=2, rollouts=2, steps=8, capacity=None, tsne_points=60)
@@ -142,8 +142,8 @@ def parse_args(argv=None):
   p.add_argument("--tsne-points", type=int, default=None, help="states in the t-SNE map (2000; 0 skips it)")
   p.add_argument("--seed-offset", type=int, default=0, help="seeds are seed_offset + range(reps)")
   p.add_argument("--preset", default="thesis-literal", choices=["thesis-literal", "thesis", "default"],
-                 help="base settings (dpp_jax.presets, the n >= 20 row; `thesis`: lambda = sigma^2 with the cap's own "
-                      "rho_a = 1, dpp_jax.studies.cap.study_hparams); the flags below override them")
+                 help="base settings (scripts.studies.presets, the n >= 20 row; `thesis`: lambda = sigma^2 with the cap's own "
+                      "rho_a = 1, scripts.studies.cap.study_hparams); the flags below override them")
   p.add_argument("--prior", default=None, choices=["zero", "mean"], help="KDPP prior (thesis preset: zero)")
   p.add_argument("--eta", type=float, default=None, help="η (thesis 0.01)")
   p.add_argument("--eta-explore", type=float, default=None, help="η_explore (0.01)")

@@ -9,7 +9,7 @@ at the last iteration) and the success rate (≥ 120°).
 A ``--grid`` entry is ``name=v1,v2,...`` (an HParams field) or ``name1,name2=v1,v2,...``
 (fields tied to the same value, e.g. ``eta,eta_explore=1,10``); entries multiply:
 
-  python scripts/cap_tune.py --grid eta,eta_explore=1,10,100 --grid state_bandwidth=1,3 \
+  python -m scripts.studies.cap_tune --grid eta,eta_explore=1,10,100 --grid state_bandwidth=1,3 \
       --seeds 2 --iterations 8 --out docs/results/hand/cap_tune
 
 Scaling the reward by c is the same run as η → c·η, η_explore → c·η_explore (the DPP
@@ -17,7 +17,7 @@ targets and the ridge fit are linear in r; the ALD test does not see r), so the 
 also the reward-scale grid. The base settings are a preset's (``--base thesis|default``,
 its learner options included; ``--prior`` overrides the prior), the dictionary capacity
 T·I·J so it cannot fill. The grid syntax and the flat sweep are `dpp_jax.sweep.parse_grid`
-and `config_sweep`, the per-configuration summary `dpp_jax.studies.cap.tune_rows`.
+and `config_sweep`, the per-configuration summary `scripts.studies.cap.tune_rows`.
 """
 
 from __future__ import annotations
@@ -35,11 +35,11 @@ import numpy as np  # noqa: E402
 
 from dpp_jax.env import StepOnce  # noqa: E402
 from dpp_jax.learners import kdpp  # noqa: E402
-from dpp_jax.results import device_name, write_json  # noqa: E402
-from dpp_jax.studies.cap import learner_settings, study_hparams, tune_rows  # noqa: E402
+from scripts.studies.tables import device_name, write_json  # noqa: E402
+from scripts.studies.cap import learner_settings, study_hparams, tune_rows  # noqa: E402
 from dpp_jax.sweep import config_sweep, parse_grid, timed_sweep  # noqa: E402
 from dpp_jax.train import TrainConfig, make_trainer  # noqa: E402
-from envs_mjx.hand_tasks import cap_params, task_env  # noqa: E402
+from scripts.studies.hand_tasks import cap_params, task_env  # noqa: E402
 
 
 def print_rows(rows: list[dict]) -> None:

@@ -16,11 +16,11 @@ and PNG figures:
         on one GPU) runs as --seeds 50 --seed-offset 0 and --seeds 50 --seed-offset 50,
         and the merge recomputes every summary from the runs' metrics (runs_*.npz).
 
-  python scripts/ch5_study.py dof --dofs 2,5,10,20,40 --algos kdpp,klspi,klspe --seeds 100
-  python scripts/ch5_study.py eta --dof 5 --values 1e-4,1e-3,1e-2,1e-1,1 --seeds 10
-  python scripts/ch5_study.py tol --dof 5 --values 0.005,0.01,0.025,0.05,0.1,0.2,0.5,1 --seeds 10
-  python scripts/ch5_study.py all --small        # the CI-sized version of all three
-  python scripts/ch5_study.py merge --inputs out/a,out/b --out out/ab
+  python -m scripts.studies.ch5_study dof --dofs 2,5,10,20,40 --algos kdpp,klspi,klspe --seeds 100
+  python -m scripts.studies.ch5_study eta --dof 5 --values 1e-4,1e-3,1e-2,1e-1,1 --seeds 10
+  python -m scripts.studies.ch5_study tol --dof 5 --values 0.005,0.01,0.025,0.05,0.1,0.2,0.5,1 --seeds 10
+  python -m scripts.studies.ch5_study all --small        # the CI-sized version of all three
+  python -m scripts.studies.ch5_study merge --inputs out/a,out/b --out out/ab
 
 Settings come from a named preset (`--preset thesis|default`, dpp_jax/presets.py); every
 row records the device, wall time (compile included) and the settings it ran with.
@@ -43,8 +43,8 @@ import numpy as np  # noqa: E402
 
 import envs_mjx  # noqa: E402
 from dpp_jax.learners import make_learner  # noqa: E402
-from dpp_jax.presets import get_preset  # noqa: E402
-from dpp_jax.results import band_curves, device_name, plot_band_panels, pyplot, summarise_runs, write_json  # noqa: E402
+from scripts.studies.presets import get_preset  # noqa: E402
+from scripts.studies.tables import band_curves, device_name, plot_band_panels, pyplot, summarise_runs, write_json  # noqa: E402
 from dpp_jax.sweep import make_sweep, planned_sweep, run_sweep  # noqa: E402
 from dpp_jax.train import make_trainer, rollout  # noqa: E402
 

@@ -4,18 +4,18 @@ Two steps, on different seeds so that the reported numbers are not the ones the 
 were chosen on:
 
   # 1. choose the deep learners' settings on seeds 0-3 (n = 5): variants x learning rates
-  python scripts/deep_dpp_study.py tune --out docs/results/deep/tune
-  python scripts/deep_dpp_study.py tune --algos deep_fqi --variants norm+mse,norm+mse+1000steps \
+  python -m scripts.studies.deep_dpp_study tune --out docs/results/deep/tune
+  python -m scripts.studies.deep_dpp_study tune --algos deep_fqi --variants norm+mse,norm+mse+1000steps \
       --out docs/results/deep/tune_fqi
   # 2. report on seeds 10-14 at the same T, I, J for all three learners, with the settings
   #    that were best on seeds 0-3 (success ever, then success at the last iteration)
-  python scripts/deep_dpp_study.py compare --dofs 5,10 --learning-rate deep_dpp=3e-3,deep_fqi=1e-3 --out docs/results/deep/compare
+  python -m scripts.studies.deep_dpp_study compare --dofs 5,10 --learning-rate deep_dpp=3e-3,deep_fqi=1e-3 --out docs/results/deep/compare
   # 3. the bottle cap with touch (32-D, 625 actions; §5.3.1's T = 10, I = 10, J = 50) on the
   #    seeds 5-9 that KDPP's cap search held out (docs/results_hand.md), η = η_explore = 10
   #    as found for KDPP there; the deep settings are step 1's, unchanged
-  python scripts/deep_dpp_study.py cap --seeds 5-9 --out docs/results/deep/cap
+  python -m scripts.studies.deep_dpp_study cap --seeds 5-9 --out docs/results/deep/cap
   # 4. speed and memory at n = 40 (the thesis's I = 10, J = 100): 1 and 100 vmapped runs
-  python scripts/deep_dpp_study.py bench --dof 40 --batch 1,100 --iterations 2 --json docs/results/deep/bench_cpu.json
+  python -m scripts.studies.deep_dpp_study bench --dof 40 --batch 1,100 --iterations 2 --json docs/results/deep/bench_cpu.json
 
 Every cell is one vmapped call over seeds (and learning rates); the wall time per
 iteration is the compiled call's time (compilation apart) divided by T, for the whole
@@ -38,8 +38,8 @@ import numpy as np  # noqa: E402
 
 import envs_mjx  # noqa: E402
 from dpp_jax.learners import deep_dpp, deep_fqi, kdpp  # noqa: E402
-from dpp_jax.presets import get_preset  # noqa: E402
-from dpp_jax.results import device_name, plot_learning_curves, summarise_runs, write_json  # noqa: E402
+from scripts.studies.presets import get_preset  # noqa: E402
+from scripts.studies.tables import device_name, plot_learning_curves, summarise_runs, write_json  # noqa: E402
 from dpp_jax.sweep import make_sweep, timed_sweep  # noqa: E402
 from dpp_jax.train import make_train  # noqa: E402
 
@@ -215,9 +215,9 @@ def compare(args):
 def cap_study(args):
   """The deep learners on the bottle cap with touch, beside KDPP's row of the same seeds."""
   from dpp_jax.env import StepOnce
-  from dpp_jax.studies import cap
+  from scripts.studies import cap
   from dpp_jax.train import TrainConfig
-  from envs_mjx.hand_tasks import cap_params, task_env
+  from scripts.studies.hand_tasks import cap_params, task_env
 
   os.makedirs(args.out, exist_ok=True)
   seeds = _ints(args.seeds)

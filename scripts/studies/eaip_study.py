@@ -1,10 +1,10 @@
 """Thesis §A.3: IPs vs EaIPs on the 2-D toy task (Figs. A-2, A-3, A-4).
 
-  python scripts/eaip_study.py --out docs/results/eaip
+  python -m scripts.studies.eaip_study --out docs/results/eaip
 
 Prints the mean DTW error per observed length (Fig. A-4) and writes fig_a2.png, fig_a3.png,
-fig_a4.png and results.json under --out. Data: `dpp_jax.eaip.toy` (stand-ins for the
-thesis's hand-drawn trajectories); evaluation: `dpp_jax.eaip.study`.
+fig_a4.png and results.json under --out. Data: `scripts.studies.eaip.toy` (stand-ins for the
+thesis's hand-drawn trajectories); evaluation: `scripts.studies.eaip.study`.
 """
 
 import argparse
@@ -14,7 +14,7 @@ import time
 
 
 import dpp_jax.eaip as eaip
-from dpp_jax.eaip import plots, study, toy
+from scripts.studies.eaip import plots, study, toy
 
 
 def main():

@@ -1,6 +1,6 @@
 """LUDPP (or exact SADPP) on the PAM finger (thesis §4.3.3, Figs. 4.11–4.13): the study's pieces.
 
-`scripts/finger_study.py` builds the env and the learner, runs the repetitions and
+`scripts/studies/finger_study.py` builds the env and the learner, runs the repetitions and
 prints; these compute what it reports and writes.
 
   convergence           first successful iteration, and the first one from which every later test succeeds
@@ -20,8 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from dpp_jax import features
-from dpp_jax.evaluation import greedy_trajectory
-from dpp_jax.results import device_name
+from scripts.studies.evaluation import greedy_trajectory
+from scripts.studies.tables import device_name
 
 THESIS = dict(active_percent=9.71, active_count=51606.17, converged_iteration=15,
               seconds_per_iteration=600.0, note="Xeon E5-2697 v2, Matlab, real hand (§4.3.3)")
@@ -56,7 +56,7 @@ def proxy_active_counts(grid, buffer, iterations: int, per_iteration: int, num: 
 
 
 def policy_rollout(env, learner, learner_state, hparams, steps: int) -> dict:
-  """The greedy test rollout (`dpp_jax.evaluation.greedy_trajectory`, key ``jax.random.key(0)``,
+  """The greedy test rollout (`scripts.studies.evaluation.greedy_trajectory`, key ``jax.random.key(0)``,
   the env's default params): obs [J+1, 8], action [J], reward [J] and valves [J, 4]."""
   traj = greedy_trajectory(env, env.default_params(), learner, learner_state, hparams, steps, jax.random.key(0))
   return dict(traj, valves=env.spec.action_table[traj["action"]])

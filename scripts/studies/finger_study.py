@@ -13,7 +13,7 @@ greedy test rollout of `dpp_jax.train`: J = 50 steps, last-step reward, success 
 (the thesis's Fig. 4.12 shows 15-step test rollouts; its criterion is ≥ −100).
 
 All repetitions are one ``jax.jit(jax.vmap(train))`` call over seeds (`dpp_jax.sweep`).
-What the study computes and draws is `dpp_jax.studies.finger`; this script builds the
+What the study computes and draws is `scripts.studies.finger`; this script builds the
 learner, runs the repetitions and prints.
 
 Sizes. The active set's capacity must hold the distinct NNS centres of one iteration's
@@ -38,10 +38,10 @@ of every one of the 531441 weights that §4.3 calls intractable): the exact dual
 `dpp_jax.learners.linear` (an N × N separable sample Gram, N ≤ T·I·J = 5000), so every
 RBF is updated every iteration (active fraction 1). It is what LUDPP approximates.
 
-  python scripts/finger_study.py --small                        # CPU: 18 min on 2 shared cores
-  python scripts/finger_study.py --algo sadpp-dual              # full SADPP, 3^12 RBFs (CPU: minutes)
-  python scripts/finger_study.py --merge a/finger_p500.json,b/finger_p500.json --out c   # reps run apart
-  python scripts/finger_study.py --sequential --capacity 98304   # thesis P_NNS = 500: H200
+  python -m scripts.studies.finger_study --small                        # CPU: 18 min on 2 shared cores
+  python -m scripts.studies.finger_study --algo sadpp-dual              # full SADPP, 3^12 RBFs (CPU: minutes)
+  python -m scripts.studies.finger_study --merge a/finger_p500.json,b/finger_p500.json --out c   # reps run apart
+  python -m scripts.studies.finger_study --sequential --capacity 98304   # thesis P_NNS = 500: H200
 """
 
 from __future__ import annotations
@@ -62,12 +62,12 @@ from dpp_jax.hparams import HParams  # noqa: E402
 from dpp_jax.learners.linear import sadpp  # noqa: E402
 from dpp_jax.learners.ludpp import ludpp  # noqa: E402
 from dpp_jax.policy_io import save_policy  # noqa: E402
-from dpp_jax.rbf_learners import with_random_init  # noqa: E402
-from dpp_jax.results import device_name  # noqa: E402
-from dpp_jax.studies import finger  # noqa: E402
+from scripts.studies.rbf_learners import with_random_init  # noqa: E402
+from scripts.studies.tables import device_name  # noqa: E402
+from scripts.studies import finger  # noqa: E402
 from dpp_jax.sweep import compile_chunked, make_sweep, select_run  # noqa: E402
 from dpp_jax.train import TrainConfig, make_train  # noqa: E402
-from envs_mjx.hand_tasks import task_env  # noqa: E402
+from scripts.studies.hand_tasks import task_env  # noqa: E402
 
 
 def merge_main(args):
@@ -148,7 +148,7 @@ def main():
   p.add_argument("--out", default="docs/results/hand")
   p.add_argument("--save-checkpoint", default=None,
                  help="save the first call's runs (rep 0 with --sequential) here with dpp_jax.checkpoint, "
-                      "for scripts/render_hand.py --checkpoint")
+                      "for scripts/studies/render_hand.py --checkpoint")
   args = p.parse_args()
   if args.merge:
     merge_main(args)

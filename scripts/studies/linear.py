@@ -1,6 +1,6 @@
 """Thesis chapters 3–4 studies of the RBF-grid learners (Figs. 3.2–3.4, 4.4–4.9): the pieces.
 
-`scripts/linear_study.py` builds the environments and grids, loops over the studies' rows
+`scripts/studies/linear_study.py` builds the environments and grids, loops over the studies' rows
 and prints; these run the rows and compute, summarise and draw what they report.
 
   run_reps          one vmapped call over reps × (grid values): states, metrics, seconds, sweep
@@ -17,11 +17,11 @@ import time
 import jax
 import numpy as np
 
-from dpp_jax.evaluation import train_with_test
+from scripts.studies.evaluation import train_with_test
 from dpp_jax.hparams import HParams
-from dpp_jax.rbf_learners import AlgoSpec, build_learner
+from scripts.studies.rbf_learners import AlgoSpec, build_learner
 from dpp_jax.resources import compiled_memory_bytes
-from dpp_jax.results import band_curves, device_name, plot_band_panels, pyplot, summarise_runs
+from scripts.studies.tables import band_curves, device_name, plot_band_panels, pyplot, summarise_runs
 from dpp_jax.sweep import make_sweep, split_by_grid, timed_sweep
 from dpp_jax.train import TrainConfig, make_trainer
 

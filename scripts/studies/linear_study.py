@@ -20,11 +20,11 @@ its repetitions (`dpp_jax.sweep.make_sweep` / `run_sweep`).
   bench   seconds per iteration and compiled memory (XLA `memory_analysis`) of SADPP
           (primal, dual), LUDPP and LULSPI at the study sizes.
 
-  python scripts/linear_study.py fig3_2 --small          # CI size, ~15 s on 2 CPU cores
-  python scripts/linear_study.py fig3_2 --reps 10 --iterations 30 --lengths 25,50,100,200
-  python scripts/linear_study.py fig4_4                   # thesis sizes: GPU
-  python scripts/linear_study.py fig4_6 --dofs 2,3,4      # thesis sizes: GPU (4 DOF: H200)
-  python scripts/linear_study.py bench --small
+  python -m scripts.studies.linear_study fig3_2 --small          # CI size, ~15 s on 2 CPU cores
+  python -m scripts.studies.linear_study fig3_2 --reps 10 --iterations 30 --lengths 25,50,100,200
+  python -m scripts.studies.linear_study fig4_4                   # thesis sizes: GPU
+  python -m scripts.studies.linear_study fig4_6 --dofs 2,3,4      # thesis sizes: GPU (4 DOF: H200)
+  python -m scripts.studies.linear_study bench --small
 
 Diagnostics beyond the thesis: ``--torque-scale s`` (fig3_2, fig4_4) multiplies the pendulum's
 torques (the RBF grid is unchanged, the action encoding being u/max|u|); ``--sweep
@@ -32,7 +32,7 @@ NAME=v1,v2`` (fig4_4, fig4_6) puts a hyperparameter grid × the repetitions into
 algorithm's one vmapped call and prints a row per value.
 
 Algorithms are named ``sadpp``, ``lspi``, ``sadpp-dual`` (the exact dual form of
-`dpp_jax.learners.linear`), ``ludpp@P`` and ``lulspi@P`` (P = P_NNS; `dpp_jax.rbf_learners`). The LUDPP active
+`dpp_jax.learners.linear`), ``ludpp@P`` and ``lulspi@P`` (P = P_NNS; `scripts.studies.rbf_learners`). The LUDPP active
 set holds at most min(M, samples per iteration × P, --max-active) RBFs (its static
 capacity); a run whose set overflowed is counted in the ``full`` column.
 
@@ -40,7 +40,7 @@ Test rollouts: `dpp_jax.train` tests the greedy policy for J steps (the explorat
 rollout length). The thesis's pendulum tests are longer than (§4.2.1: 500 vs 200) or
 independent of (§3.3: several J) the rollout length, so every study here re-tests each
 iteration's policy with a greedy rollout of --test-steps steps from the deterministic
-start (`dpp_jax.evaluation.train_with_test`); ``test_reward`` and ``success`` below are
+start (`scripts.studies.evaluation.train_with_test`); ``test_reward`` and ``success`` below are
 that test's.
 
 Settings the thesis leaves open and what is used (docs/results_linear.md discusses them):
@@ -49,7 +49,7 @@ Settings the thesis leaves open and what is used (docs/results_linear.md discuss
 10×50 is stated for 4 DOF); relative joint angles; analytic kinematics (equal to
 mjx.kinematics within 1e-5, and much faster to compile on the CPU).
 
-The rows, summaries, figures and the benchmark are `dpp_jax.studies.linear`; this script
+The rows, summaries, figures and the benchmark are `scripts.studies.linear`; this script
 builds the environments and grids, runs the studies' rows and prints.
 """
 
@@ -71,12 +71,12 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import envs_mjx  # noqa: E402
-from dpp_jax.evaluation import train_with_test, value_and_policy_maps  # noqa: E402
+from scripts.studies.evaluation import train_with_test, value_and_policy_maps  # noqa: E402
 from dpp_jax.features import default_grid  # noqa: E402
 from dpp_jax.hparams import HParams, check_positive_int  # noqa: E402
-from dpp_jax.rbf_learners import build_learner, parse_algos, with_random_init  # noqa: E402
-from dpp_jax.results import device_name, write_json  # noqa: E402
-from dpp_jax.studies import linear  # noqa: E402
+from scripts.studies.rbf_learners import build_learner, parse_algos, with_random_init  # noqa: E402
+from scripts.studies.tables import device_name, write_json  # noqa: E402
+from scripts.studies import linear  # noqa: E402
 from dpp_jax.train import TrainConfig  # noqa: E402
 
 SMALL = {
@@ -136,7 +136,7 @@ def ludpp_options(args) -> dict:
 
 
 def run_grid_study(study, args, env, grid, cfg, algos, hparams, test_steps, tag="", env_params=None):
-  """`dpp_jax.studies.linear.run_grid_study` with the flags' settings; prints each row."""
+  """`scripts.studies.linear.run_grid_study` with the flags' settings; prints each row."""
   return linear.run_grid_study(study, env, grid, cfg, algos, hparams, test_steps, reps=args.reps,
                                seed_offset=args.seed_offset, max_active=args.max_active,
                                ludpp_options=ludpp_options(args), sweep_grid=parse_sweep(args.sweep), small=args.small,

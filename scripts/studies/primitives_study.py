@@ -1,6 +1,6 @@
 """KDPP on the reacher's 4n+1 increments vs on DMP primitives as its action set (thesis ch. 6, App. A).
 
-  python scripts/primitives_study.py --dofs 2 --seeds 10 --out docs/results/eaip/primitives.json
+  python -m scripts.studies.primitives_study --dofs 2 --seeds 10 --out docs/results/eaip/primitives.json
 
 Both arms: the `thesis` preset (§5.2.1 values, get_preset("thesis", n)), absolute angles,
 analytic kinematics, the same T and I and the same base control steps per iteration
@@ -21,8 +21,8 @@ configure_cpu()
 import envs_mjx  # noqa: E402
 import jax  # noqa: E402
 from dpp_jax.learners import kdpp  # noqa: E402
-from dpp_jax.presets import get_preset  # noqa: E402
-from dpp_jax.results import summarise_runs  # noqa: E402
+from scripts.studies.presets import get_preset  # noqa: E402
+from scripts.studies.tables import summarise_runs  # noqa: E402
 from dpp_jax.sweep import make_sweep, run_sweep  # noqa: E402
 from dpp_jax.train import TrainConfig, make_train  # noqa: E402
 from envs_mjx.primitives import reacher_primitive_env  # noqa: E402

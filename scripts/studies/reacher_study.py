@@ -3,7 +3,7 @@
 One vmapped call per (n, angle convention) over S seeds; prints a table and writes it as
 JSON (and a learning-curve figure per n) for docs/results.md.
 
-  python scripts/reacher_study.py --dofs 2,5,10 --seeds 10 --preset thesis --angles relative,absolute
+  python -m scripts.studies.reacher_study --dofs 2,5,10 --seeds 10 --preset thesis --angles relative,absolute
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ import jax  # noqa: E402
 
 import envs_mjx  # noqa: E402
 from dpp_jax.learners import kdpp  # noqa: E402
-from dpp_jax.presets import get_preset  # noqa: E402
-from dpp_jax.results import plot_learning_curves, summarise_runs  # noqa: E402
+from scripts.studies.presets import get_preset  # noqa: E402
+from scripts.studies.tables import plot_learning_curves, summarise_runs  # noqa: E402
 from dpp_jax.sweep import make_sweep, run_sweep  # noqa: E402
 from dpp_jax.train import make_train  # noqa: E402
 

@@ -13,7 +13,7 @@ runs `--seeds` seeds from `--seed-offset`, so settings chosen on seeds 0–9 are
 fresh seeds with ``--seed-offset 100``. Each static combination's rows are appended to
 `--json` (JSON lines) as soon as it finishes.
 
-  python scripts/reading_study.py --dofs 5 --angles absolute --regularizer sigma2_n,sigma2 \
+  python -m scripts.studies.reading_study --dofs 5 --angles absolute --regularizer sigma2_n,sigma2 \
       --prior zero,mean --action-bandwidth 1,11.43 --seeds 10 --json runs/reading.jsonl
 """
 
@@ -37,8 +37,8 @@ import numpy as np  # noqa: E402
 import envs_mjx  # noqa: E402
 from dpp_jax.cli import HPARAM_FLAGS, _float_list  # noqa: E402
 from dpp_jax.learners import make_learner  # noqa: E402
-from dpp_jax.presets import get_preset  # noqa: E402
-from dpp_jax.results import device_name, markdown_table, summarise_grid  # noqa: E402
+from scripts.studies.presets import get_preset  # noqa: E402
+from scripts.studies.tables import device_name, markdown_table, summarise_grid  # noqa: E402
 from dpp_jax.sweep import make_sweep, run_sweep  # noqa: E402
 from dpp_jax.train import make_train  # noqa: E402
 

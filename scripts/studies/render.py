@@ -1,13 +1,13 @@
 """Rendered frames of an episode of the two hand tasks: a PNG strip, a GIF (or mp4) and JSON.
 
-Tasks (`envs_mjx.hand_tasks`): ``finger`` (the PAM finger reaching θ_a = 1.5, θ_b = 1.0
+Tasks (`scripts.studies.hand_tasks`): ``finger`` (the PAM finger reaching θ_a = 1.5, θ_b = 1.0
 rad, thesis §4.3.3) and ``cap`` (two PAM fingers unscrewing a bottle cap, §5.3.1).
 
 What is shown. A policy (`RenderPolicy`: greedy in a learner state restored from a
 checkpoint, `checkpoint_policy`; learned here by a short run, `train_quick`; untrained,
 `untrained_policy`; or uniformly random actions) is rolled out for J env steps by the MJX
 env under `jax.jit`, exactly as `dpp_jax.train`'s greedy test rollout does it
-(`dpp_jax.evaluation.record_episode`), and the env state after every step is kept.
+(`scripts.studies.evaluation.record_episode`), and the env state after every step is kept.
 
 One frame per env step, not per physics substep: frame t shows the physics state after
 t actions (t = 0 the start state; one action is 0.25 s of simulated time), so the video
@@ -26,7 +26,7 @@ fingertip pads) turn yellow with their touch value T = tanh(f / 1 N).
 
 Rendering is headless through `mujoco.Renderer` with MuJoCo's OpenGL backend, chosen by
 ``MUJOCO_GL`` before mujoco is first imported (importing this package imports it): set it
-first (``scripts/render_hand.py --gl`` does). `check_gl` says whether it renders.
+first (``scripts/studies/render_hand.py --gl`` does). `check_gl` says whether it renders.
 
   render_episode(task, env, policy, out=..., steps=..., ...)   # -> the JSON summary it wrote
 """
@@ -46,7 +46,7 @@ import numpy as np
 
 from dpp_jax import checkpoint as ckpt
 from dpp_jax import features
-from dpp_jax.evaluation import Episode, record_episode
+from scripts.studies.evaluation import Episode, record_episode
 from dpp_jax.hparams import HParams
 from dpp_jax.policy_io import restore_policy
 from dpp_jax.sweep import make_sweep, select_run
@@ -173,7 +173,7 @@ def random_policy(seed: int) -> RenderPolicy:
 def quick_learner(task: str, env, *, capacity: int | None, nearest: int, rollouts: int):
   """(learner, HParams) of a short learning run: LUDPP on the finger, KDPP on the cap.
 
-  Finger: the `scripts/finger_study.py --small` setting (3 RBFs per dimension, P_NNS =
+  Finger: the `scripts/studies/finger_study.py --small` setting (3 RBFs per dimension, P_NNS =
   `nearest`, active-set capacity `rollouts`·J·P_NNS by default, thesis §4.2.1's γ, η,
   η_explore, σ). Cap: KDPP with the library's default HParams and a dictionary of
   `capacity` entries (default 256).
@@ -200,7 +200,7 @@ def untrained_policy(task: str, env, *, seed: int, capacity: int | None, nearest
 
 
 def train_quick(task: str, env, *, iterations: int, rollouts: int, seed: int, capacity: int | None,
-                nearest: int, save_dir: str | None = None, source: str = "envs_mjx.render",
+                nearest: int, save_dir: str | None = None, source: str = "scripts.studies.render",
                 progress: Callable | None = None) -> RenderPolicy:
   """Learns for `iterations` iterations of `rollouts` × J samples (one run, `seed`).
 

@@ -11,7 +11,7 @@ the MJX env under `jax.jit`, exactly as `dpp_jax.train`'s greedy test rollout do
 of a learner state restored from a `dpp_jax.checkpoint.Checkpointer` directory
 (``--checkpoint``, e.g. one written by ``dpp-train --env finger --checkpoint-dir ...``),
 or of a short learning run made here (``--train-iterations K``, default 16 on the finger
-and 5 on the cap: LUDPP with P_NNS = 10 on the finger as ``scripts/finger_study.py
+and 5 on the cap: LUDPP with P_NNS = 10 on the finger as ``scripts/studies/finger_study.py
 --small``, KDPP with a 256-entry dictionary on the cap; ``--save-checkpoint DIR`` keeps
 it), or uniformly random actions (``--policy random``).
 
@@ -39,7 +39,7 @@ environment's MUJOCO_GL, else osmesa. It must be chosen before mujoco is importe
 this script imports `envs_mjx` (which imports mujoco) only after `select_gl`; if the
 backend cannot start it exits with status 2 and says why.
 
-The work is `envs_mjx.render` (policies, the rollout, the render model, frames and
+The work is `scripts.studies.render` (policies, the rollout, the render model, frames and
 files); this script parses the flags, picks the policy and prints.
 
 Outputs in --out (default docs/results/hand/render): ``<task>_strip.png`` (--strip-frames
@@ -48,10 +48,10 @@ frames side by side, each labelled with time, step and the joint or cap angles),
 plugin are installed) and ``<task>_episode.json`` (where the policy came from, actions,
 rewards, angles per step, timings).
 
-  MUJOCO_GL=osmesa python scripts/render_hand.py --task finger      # CPU: ~60 s, most of it learning
-  MUJOCO_GL=osmesa python scripts/render_hand.py --task cap         # CPU: ~80 s
-  MUJOCO_GL=egl python scripts/render_hand.py --task finger --checkpoint runs/finger_ck --run 0
-  python scripts/render_hand.py --check-gl                   # only test the GL backend
+  MUJOCO_GL=osmesa python -m scripts.studies.render_hand --task finger      # CPU: ~60 s, most of it learning
+  MUJOCO_GL=osmesa python -m scripts.studies.render_hand --task cap         # CPU: ~80 s
+  MUJOCO_GL=egl python -m scripts.studies.render_hand --task finger --checkpoint runs/finger_ck --run 0
+  python -m scripts.studies.render_hand --check-gl                   # only test the GL backend
 """
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ configure_cpu()
 
 from dpp_jax import checkpoint as ckpt  # noqa: E402
 
-TASKS = ("finger", "cap")  # envs_mjx.hand_tasks.TASKS (not imported here: it imports mujoco)
+TASKS = ("finger", "cap")  # scripts.studies.hand_tasks.TASKS (not imported here: it imports mujoco)
 GL_BACKENDS = ("egl", "osmesa", "glfw")
 OUT = os.path.join("docs", "results", "hand", "render")
 # (iterations, rollouts) of the in-script run: finger as finger_study.py's repetition 0,
@@ -110,14 +110,14 @@ def select_gl(backend: str | None) -> str:
 
 
 def import_render(backend: str):
-  """envs_mjx.render, imported after `select_gl`; checks that the backend renders.
+  """scripts.studies.render, imported after `select_gl`; checks that the backend renders.
 
   Raises:
     GLError: mujoco cannot import its GL backend (mujoco 4.0.1 with MUJOCO_GL=osmesa and
-      no libOSMesa: PyOpenGL raises AttributeError), or `envs_mjx.render.check_gl` fails.
+      no libOSMesa: PyOpenGL raises AttributeError), or `scripts.studies.render.check_gl` fails.
   """
   try:
-    from envs_mjx import render
+    from scripts.studies import render
   except Exception as e:  # noqa: BLE001 -- the GL stacks raise ImportError, AttributeError, RuntimeError...
     raise GLError(f"MUJOCO_GL={backend} cannot render: {type(e).__name__}: {e}. {APT_HINT}") from e
   try:
@@ -188,7 +188,7 @@ def get_policy(render, args):
   """(env, RenderPolicy) from the flags: a checkpoint, a quick run, the untrained or a random policy."""
   if args.checkpoint and args.policy == "greedy":
     return render.checkpoint_policy(args.task, args.checkpoint, step=args.step, run=args.run)
-  from envs_mjx.hand_tasks import task_env
+  from scripts.studies.hand_tasks import task_env
 
   env = task_env(args.task)
   if args.policy == "random":
@@ -199,12 +199,12 @@ def get_policy(render, args):
   print(f"render_hand: learning {args.train_iterations} iteration(s) on {args.task} "
         f"({args.rollouts} rollouts × {env.spec.horizon} steps each)", flush=True)
   return env, render.train_quick(args.task, env, iterations=args.train_iterations, seed=args.seed,
-                                 save_dir=args.save_checkpoint, source="scripts/render_hand.py",
+                                 save_dir=args.save_checkpoint, source="scripts/studies/render_hand.py",
                                  progress=print_progress, **options)
 
 
 def run(render, args) -> dict:
-  """Gets the policy, then `envs_mjx.render.render_episode`; prints and returns the summary."""
+  """Gets the policy, then `scripts.studies.render.render_episode`; prints and returns the summary."""
   t0 = time.perf_counter()
   env, policy = get_policy(render, args)
   summary = render.render_episode(args.task, env, policy, out=args.out, steps=args.steps, seed=args.seed,

@@ -7,8 +7,8 @@ one process: on one device (`run_sweep`) and split over all visible devices
 backend reports it, and how far the two results are apart run for run (integer metrics
 must be equal; float metrics within float32 rounding of the ridge solves).
 
-  python scripts/scaling_study.py --dofs 2,5,10,20,40 --seeds 100            # on a multi-GPU host
-  XLA_FLAGS=--xla_force_host_platform_device_count=4 python scripts/scaling_study.py --dofs 2 --seeds 8 --iterations 5
+  python -m scripts.studies.scaling_study --dofs 2,5,10,20,40 --seeds 100            # on a multi-GPU host
+  XLA_FLAGS=--xla_force_host_platform_device_count=4 python -m scripts.studies.scaling_study --dofs 2 --seeds 8 --iterations 5
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 
 import envs_mjx  # noqa: E402
 from dpp_jax.learners import make_learner  # noqa: E402
-from dpp_jax.presets import get_preset  # noqa: E402
+from scripts.studies.presets import get_preset  # noqa: E402
 from dpp_jax import sharding  # noqa: E402
 from dpp_jax.sweep import make_sweep  # noqa: E402
 from dpp_jax.train import make_train  # noqa: E402

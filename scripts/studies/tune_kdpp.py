@@ -6,7 +6,7 @@ sorted by success rate: "ever" (any iteration's greedy test succeeded) and "fina
 (the last iteration's did). Used to find the library's default settings
 (docs/results.md records the runs).
 
-  python scripts/tune_kdpp.py --dof 5 --state-bandwidth 0.5,1,2 --eta-explore 0.01,0.1 --seeds 3
+  python -m scripts.studies.tune_kdpp --dof 5 --state-bandwidth 0.5,1,2 --eta-explore 0.01,0.1 --seeds 3
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Figures A-2, A-3 and A-4 of the thesis for `dpp_jax.eaip.study` results (matplotlib imported on call)."""
+"""Figures A-2, A-3 and A-4 of the thesis for `scripts.studies.eaip.study` results (matplotlib imported on call)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from typing import Sequence
 
 import numpy as np
 
-from dpp_jax.eaip import toy
+from scripts.studies.eaip import toy
 
 
 def _rectangles(ax, heights: Sequence[float], labels: Sequence[str]):
