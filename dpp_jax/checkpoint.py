@@ -11,7 +11,7 @@ iterations (N = `TrainState.iteration`):
                    seconds per iteration, versions, CRC-32 of the meta and of itself
   DIR/.lock        held (fcntl.flock) by the one process writing the directory
 
-docs/checkpoints.md states the guarantees and how each is kept. In short: orbax (0.12,
+docs/guide/checkpoints.md states the guarantees and how each is kept. In short: orbax (0.12,
 through its public API only) writes a step into a temporary directory, renames it into
 place when complete, and lists finished steps only. This module adds what orbax does not
 give: the manifest's CRC-32s, checked on every restore (a damaged step raises

@@ -6,7 +6,7 @@ executed in chunks of ``--checkpoint-every`` iterations, each a call of the same
 program; between chunks a progress bar (on a terminal; one printed line per iteration
 otherwise, or with ``--no-progress``) shows iterations done, the mean test reward and the
 ETA, and with ``--checkpoint-dir`` the state is saved (orbax; ``--resume`` continues from
-the newest good checkpoint, see docs/checkpoints.md). Writes ``OUT/metrics.csv`` (one row
+the newest good checkpoint, see docs/guide/checkpoints.md). Writes ``OUT/metrics.csv`` (one row
 per run × iteration), ``OUT/learning_curve.png``, and ``OUT/summary.json``. Exits with
 status 3 (and says so) if any run produced NaN/Inf, 2 on bad input or a checkpoint that
 does not match the settings.
@@ -235,7 +235,7 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--quiet", action="store_true", help="print only the summary")
   p.add_argument("--no-progress", action="store_true",
                  help="print one line per iteration instead of the progress bar (also the default off a terminal)")
-  p.add_argument("--checkpoint-dir", help="save a checkpoint after every chunk into this directory (docs/checkpoints.md)")
+  p.add_argument("--checkpoint-dir", help="save a checkpoint after every chunk into this directory (docs/guide/checkpoints.md)")
   p.add_argument("--checkpoint-every", type=int,
                  help="iterations per compiled chunk and per checkpoint (default: 10 with --checkpoint-dir, else 1)")
   p.add_argument("--keep-checkpoints", type=int, default=3, help="newest checkpoints kept (default: 3)")

@@ -27,7 +27,7 @@ Conventions:
     0, so keep TOL well above the δ error (float32: ~1e-5, see Numerics; the thesis uses
     0.025–1).
 
-How `dictionary_insert` avoids M sequential triangular solves (docs/design_notes.md,
+How `dictionary_insert` avoids M sequential triangular solves (docs/reference/design_notes.md,
 "Performance ideas"): one batched solve Z = L⁻¹ K(D, X) [C, M] gives every candidate's projection and
 δ_j = 1 − ‖Z[:, j]‖² against the current dictionary. δ only shrinks as D grows, so a
 candidate whose δ is already ≤ TOL is rejected without further work. Accepting candidate m

@@ -51,7 +51,7 @@ class HParams(NamedTuple):
   """Dynamic hyperparameters (each a scalar, or batched along leading axes for sweeps).
 
   The defaults are the library's working KDPP settings for the reacher (`presets.
-  default_preset`; docs/results.md); `presets.thesis_preset` has the thesis's §5.2.1
+  default_preset`; docs/results/chapter5.md); `presets.thesis_preset` has the thesis's §5.2.1
   values (σ = 0.1, TOL = 0.025, η = η_explore = 0.01).
 
   Attributes:

@@ -23,7 +23,7 @@ Conventions:
     are replaced by 0 with `jnp.where`, so garbage (even inf/NaN) in unused rows or weights
     never reaches a result. Without a mask, every row counts.
 
-Numerics (a decision, see docs/design_notes.md, "Performance ideas"):
+Numerics (a decision, see docs/reference/design_notes.md, "Performance ideas"):
   - Kernel matrices use ‖x‖² + ‖y‖² − 2 x·y on the inputs scaled by 1/ρ, so no [N, M, d]
     tensor is formed. The cross term is a matmul at ``Precision.HIGHEST``: at TF32 (the GPU
     default for float32) x·y carries a relative error of ~1e-3, which the cancellation

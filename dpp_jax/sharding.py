@@ -22,7 +22,7 @@ Conventions:
   - Inputs are placed with `jax.make_array_from_callback`: every process builds the same
     `Sweep` (make_sweep is deterministic) and contributes the rows of its own devices, so
     the same code runs on one host or on many after `jax.distributed.initialize()`
-    (docs/scaling.md).
+    (docs/guide/sweeps_and_scaling.md).
   - Outputs: on one process, jax Arrays (padding dropped); with several processes, the
     global arrays are gathered onto every process with
     `multihost_utils.process_allgather(..., tiled=True)` and returned as NumPy arrays.

@@ -40,7 +40,7 @@ def spd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
 # times the mean diagonal of the used block. Level 0 is the exact system, so a solve that
 # succeeds is bit-for-bit the unjittered one. float32 Cholesky of a Gram matrix whose
 # condition number exceeds ~1/eps (1.2e-7) is not positive definite in rounding; 1e-6 of
-# the mean diagonal bounds the condition number near 1e6 (docs/algorithms.md, "Solves").
+# the mean diagonal bounds the condition number near 1e6 (docs/reference/algorithms.md, "Solves").
 JITTER_LEVELS = (0.0, 1e-6, 1e-5, 1e-4, 1e-3)
 
 
@@ -101,7 +101,7 @@ def masked_solve(matrix, rhs, mask=None, reg=0.0, *, penalty=None, symmetric: bo
     jitter_levels: static tuple of relative jitter levels, the first tried first.
     min_pivot_ratio: static; > 0 also retries a finite solve whose factor's `pivot_ratio`
       is below it (a numerically singular system that the factorisation happened to get
-      through: float32 Cholesky does on the GPU where the CPU's fails, docs/results.md).
+      through: float32 Cholesky does on the GPU where the CPU's fails, docs/results/chapter5.md).
       0 (default): finiteness alone decides, the solve is the plain `spd_solve` /
       `jnp.linalg.solve`.
 

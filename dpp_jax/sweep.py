@@ -252,7 +252,7 @@ def planned_sweep(train, sweep: Sweep, *, available: int | None = None, where: s
   of the last run keeps one shape, and copies change nothing that depends on the batch
   (the capacity bucket is the batch's largest dictionary). Results equal `run_sweep`'s to
   float rounding (XLA may vectorise a reduction differently at another batch size; a
-  chaotic learning run can then diverge from it, docs/results.md "The same cell in two
+  chaotic learning run can then diverge from it, docs/results/chapter5.md "The same cell in two
   programs").
 
   Args:

@@ -51,7 +51,7 @@ def enable_compilation_cache(path: str | None = None) -> str:
 
   A program compiled once (same shapes, static config, jax/jaxlib and XLA flags) is then
   loaded from disk by later processes instead of compiled again: `dpp-train` calls this
-  unless ``--no-compile-cache`` is given (docs/benchmarks.md measures what it saves).
+  unless ``--no-compile-cache`` is given (docs/reference/performance.md measures what it saves).
   Every program is cached, however quickly it compiled. Call before the first
   compilation; later calls only change the directory.
   """

@@ -40,7 +40,7 @@ about +z with damping 0.005 N·m·s/rad and dry friction (``frictionloss``) 0.02
 (``params.cap_damping``, ``params.cap_frictionloss``; our choices, no screw coupling: the
 cap turns without rising). The only colliding geoms are the cap and the two distal
 capsules (Shadow's ``C_ffdistal``: radius 7.05 mm, half-length 12 mm, condim 3 here,
-friction 1): capsule–cylinder, a pair MJX supports (see docs/design_notes.md). No other finger geom
+friction 1): capsule–cylinder, a pair MJX supports (see docs/reference/design_notes.md). No other finger geom
 collides. Unscrewing is counter-clockwise seen from above ("lefty-loosey"), i.e. a
 positive hinge angle φ about +z.
 

@@ -162,7 +162,7 @@ def reacher_mjcf(dof: int, *, angles: Angles = "relative") -> str:
   ``link{i}``, ``link0`` at the origin, and the site ``end_effector`` at the tip of the
   last link. Hinge ranges: ±π/2 for ``angles="relative"`` (qpos = θ), ±π for
   ``angles="absolute"`` (qpos_i = θ_i − θ_{i−1} ∈ [−π, π]). Gravity is off and the
-  sparse Jacobian is used (see docs/design_notes.md: the dense one deadlocked `mjx.step` on the CPU).
+  sparse Jacobian is used (see docs/reference/design_notes.md: the dense one deadlocked `mjx.step` on the CPU).
 
   Args:
     dof: number of joints n, 1…40.

@@ -2,10 +2,9 @@
 
 Two names per environment:
   ``"recommended"``  what learns the task best in this project's studies: chosen on seeds 0–9,
-                     reported on fresh seeds (docs/results/chapter5.md for the reacher,
-                     docs/results/chapter4.md and chapter5.md for the hand tasks);
+                     reported on fresh seeds (each recipe's `source` names the page);
   ``"thesis"``       the values the thesis states for the task (§3.3, §4.3.3, §5.2.1,
-                     §5.3.1), filled where it is silent with the choices docs/algorithms.md
+                     §5.3.1), filled where it is silent with the choices docs/reference/algorithms.md
                      names.
 They are data a user can read and replace (`dataclasses.replace(recipe, ...)`); how they
 were found is in the docs, not here.
@@ -87,7 +86,7 @@ def pendulum(name: str) -> Recipe:
     raise unknown_recipe("pendulum", name, NAMES)
   return Recipe(algo="kdpp", learner=dict(capacity=1024, ridge="feature", prior="zero", regularizer="sigma2"),
                 hparams=dict(eta=0.01, eta_explore=0.01, gamma=0.95, sigma=0.01),
-                iterations=30, rollouts=5, steps=200, source="docs/results/chapter3.md")
+                iterations=30, rollouts=5, steps=200, source="docs/results/chapters3_4.md")
 
 
 def finger(name: str) -> Recipe:
@@ -97,7 +96,7 @@ def finger(name: str) -> Recipe:
     raise unknown_recipe("finger", name, NAMES)
   return Recipe(algo="kdpp", learner=dict(capacity=1024, ridge="feature", prior="zero", regularizer="sigma2"),
                 hparams=dict(eta=1e-4, eta_explore=0.01, gamma=0.95, sigma=0.01),
-                iterations=20, rollouts=5, steps=50, source="docs/results/chapter4.md")
+                iterations=20, rollouts=5, steps=50, source="docs/results/hand.md")
 
 
 def bottle_cap(name: str) -> Recipe:
@@ -110,4 +109,4 @@ def bottle_cap(name: str) -> Recipe:
   return Recipe(algo="kdpp", learner=dict(capacity=5000, ridge="feature", prior="zero", regularizer="sigma2_n"),
                 hparams=dict(eta=0.01, eta_explore=0.01, gamma=0.95, sigma=0.1, tol=0.05, state_bandwidth=1.0,
                              action_bandwidth=1.0),
-                iterations=10, rollouts=10, steps=50, source="docs/results/chapter5.md")
+                iterations=10, rollouts=10, steps=50, source="docs/results/hand.md")

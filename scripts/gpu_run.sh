@@ -6,9 +6,9 @@
 # of 16 MiB, so checkpoints stay out of /tmp/res (in /tmp/ckpt). The GPU image has jax 0.11 but no
 # MuJoCo: carry the wheels (see gpu_session.sh for the pip download line) in .whl.
 #
-# What is still to run, one device call (<= 600 s) per line, most valuable first (docs/gpu.md):
+# What is still to run, one device call (<= 600 s) per line, most valuable first (docs/lab/device_ledger.md):
 #   (session 18 ran the reading rows in float64 at 5, 10, 20, 40 DOF, the roofline and the
-#    cross_precision stage: docs/results.md, docs/benchmarks.md)
+#    cross_precision stage: docs/results/chapter5.md, docs/reference/performance.md)
 #   CAP_TAG=_rho2 CAP_THESIS_S=560 CAP_EXTRA="--state-bandwidth 2" bash scripts/gpu_run.sh cap_thesis
 #       # issue 15: the cap with rho_s = 2 (compiling alone takes 150-205 s on the card; two shorter calls ended early)
 #   RHO_DOFS=10 RHO_ANGLES=relative RHO_A=3 RHO_S=0.7 RHO_TOL=0.1 RHO_SEEDS=50 RHO_OFFSET=150 \
@@ -99,7 +99,7 @@ for s in "$@"; do
     deep_bench) stage deep_bench 300 python3 -m scripts.studies.deep_dpp_study bench --dof 40 --batch 1,100 --iterations 2 \
                   --max-run-gb 60 --json /tmp/res/deep_bench_gpu.json ;;  # issue 18: n = 40, 1 and 100 runs beside KDPP
     deep) stage deep 400 python3 -m scripts.studies.deep_dpp_study compare --dofs "${DEEP_DOFS:-5,10,20,40}" \
-            --seeds "${DEEP_SEEDS:-10-29}" --out /tmp/res/deep ;;  # docs/deep_dpp.md; needs optax (a wheel in .whl)
+            --seeds "${DEEP_SEEDS:-10-29}" --out /tmp/res/deep ;;  # docs/results/deep_dpp.md; needs optax (a wheel in .whl)
     # relative angles: with absolute ones no rollout can succeed from 20 DOF on
     # (envs_mjx.reacher.success_step_bound); 20 and 40 take the preset's I = 10, TOL = 0.05, C = 4096.
     reading_kdpp) stage reading_kdpp 560 python3 -m scripts.studies.reading_study --algos kdpp \
@@ -111,7 +111,7 @@ for s in "$@"; do
                       --angles relative --regularizer sigma2 --prior zero,mean --eta-explore 0.01,0.03 \
                       --action-bandwidth 1,11.43 --state-bandwidth 0.7,1 --tol 0.05,0.2 --sigma 0.1,0.001 --seeds 10 \
                       --json /tmp/res/reading_screen.jsonl ;;
-    # The state kernel's width with TOL (docs/results.md, "The state kernel's width"): choosing seeds
+    # The state kernel's width with TOL (docs/results/chapter5.md, "The state kernel's width"): choosing seeds
     # 0–9, the thesis reading at 10 DOF with absolute angles; RHO_OFFSET=100 repeats the chosen row fresh.
     # RHO_TAG names the log of one row, so several rows can run in one call (the rows append to one .jsonl).
     reading_rho_s) stage reading_rho_s${RHO_TAG:-} 560 python3 -m scripts.studies.reading_study --algos kdpp --dofs "${RHO_DOFS:-10}" \

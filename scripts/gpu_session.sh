@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One device-tool call: install the carried MuJoCo wheels, then the GPU measurements of
-# docs/benchmarks.md and docs/results.md, each stage under its own time limit so that a
+# docs/reference/performance.md and docs/results/chapter5.md, each stage under its own time limit so that a
 # slow stage cannot lose the others' output. The GPU image has jax 0.11 but no MuJoCo;
 # fetch the wheels here first (folder .whl, listed in .git/info/exclude):
 #   pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \

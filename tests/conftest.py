@@ -12,7 +12,7 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 # (they inherit this environment) and never the user's ~/.cache, so no run depends on an
 # earlier one. Tests build the same programs from fresh closures (make_train per test), so
 # JAX's in-memory cache misses; the on-disk one keys on the program's HLO and hits: 15-20 %
-# less test time (docs/benchmarks.md, "The test suite's time"). Loading an executable gives
+# less test time (docs/reference/performance.md, "The test suite's time"). Loading an executable gives
 # the same machine code as compiling it, so the bit-exactness tests are unaffected.
 _OWN_CACHE = "DPP_JAX_COMPILATION_CACHE" not in os.environ
 if _OWN_CACHE:
@@ -22,7 +22,7 @@ if _OWN_CACHE:
 
 # The tests compile at LLVM -O1 (`DPP_JAX_TEST_OPT_LEVEL`, default 1; 2 is XLA's default,
 # what users run): half the compile time, which is most of the suite's time, at the same run
-# time on these small programs (docs/benchmarks.md, "The test suite's time"). Every
+# time on these small programs (docs/reference/performance.md, "The test suite's time"). Every
 # numerical test holds at both levels; three that compared *different* programs to the bit
 # or to float32 noise compare them to rounding instead (at -O2 the bucketed chunked run is
 # bit-identical to one call). -O0 breaks more.

@@ -9,7 +9,7 @@ the same set of touching geom pairs (MJX returns several points per capsule–cy
 pair, C one), deepest penetration depth within 1e-4 m, the same touch zones
 non-zero and touch forces within 30 % (measured 23 %: MJX's capsule–cylinder collider
 returns several points per pair where C returns one, so the soft contact forces differ;
-docs/design_notes.md).
+docs/reference/design_notes.md).
 
 Compile budget: one jitted `mjx.forward` (`_forward`) and one jitted vmapped rollout of
 B = 8 envs × T = 6 steps (`_rollouts`, ~11 s to compile on this CPU), reused by every
@@ -157,7 +157,7 @@ def test_mjx_contacts_and_touch_match_mujoco_c():
   geom_x = np.asarray(dx._impl.contact.geom)
   active = dist_x < 0  # MJX keeps a fixed number of candidate contacts; penetrating ones are real
   # MJX's capsule–cylinder collider returns several points per pair where C returns one
-  # (docs/design_notes.md): compare the set of touching geom pairs and each pair's deepest point.
+  # (docs/reference/design_notes.md): compare the set of touching geom pairs and each pair's deepest point.
   pairs_x = {tuple(int(g) for g in geom_x[i]) for i in np.nonzero(active)[0]}
   assert d.ncon == 2 and pairs_c == pairs_x
   tips = {m.geom("f0_tip").id, m.geom("f1_tip").id}

@@ -1,6 +1,6 @@
 """The bottle-cap hyperparameter search (scripts/studies/cap_tune.py): the per-config summary of
 `scripts.studies.cap.tune_rows`, and the script refusing bad values before compiling (no
-simulation: the search itself is a study, docs/results_hand.md). The grid syntax and the
+simulation: the search itself is a study, docs/results/hand.md). The grid syntax and the
 config × seed sweep are dpp_jax.sweep's (tests/test_sweep.py)."""
 
 import os

@@ -1,5 +1,5 @@
 """scripts/studies/deep_dpp_study.py end to end at a tiny size: what the GPU `deep` stage and the
-bench rows of docs/deep_dpp.md run."""
+bench rows of docs/results/deep_dpp.md run."""
 
 import json
 import os

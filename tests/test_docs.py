@@ -1,4 +1,4 @@
-"""docs/algorithms.md points every equation at code that exists: each `a.b` name in its
+"""docs/reference/algorithms.md points every equation at code that exists: each `a.b` name in its
 tables' code column resolves to an attribute of dpp_jax, dpp_jax.learners or envs_mjx."""
 
 import importlib
@@ -7,7 +7,7 @@ import re
 
 import pytest
 
-DOC = pathlib.Path(__file__).resolve().parent.parent / "docs" / "algorithms.md"
+DOC = pathlib.Path(__file__).resolve().parent.parent / "docs" / "reference" / "algorithms.md"
 ROOTS = ("dpp_jax", "dpp_jax.learners", "")
 
 
@@ -59,4 +59,4 @@ def test_algorithms_md_has_code_refs():
 
 @pytest.mark.parametrize("name", _code_refs())
 def test_algorithms_md_code_ref_exists(name):
-  assert _resolves(name), f"docs/algorithms.md names {name}, which does not exist"
+  assert _resolves(name), f"docs/reference/algorithms.md names {name}, which does not exist"

@@ -4,7 +4,7 @@ References: a float64 NumPy forward kinematics written as a chain of 2-D rotatio
 the cumulative-angle formula of the analytic backend) and MuJoCo C (`mj_kinematics` on the
 same MJCF and qpos). Tolerance 1e-5 (float32 JAX against float64 references).
 
-Compile time budget (this CPU, docs/design_notes.md): `mjx.kinematics` takes ~1 s to compile at n = 2,
+Compile time budget (this CPU, docs/reference/design_notes.md): `mjx.kinematics` takes ~1 s to compile at n = 2,
 ~2 s at n = 5, ~4 s at n = 10, 13–27 s at n = 20 and 30–45 s at n = 40, so MJX is checked
 at n ≤ 10, and n = 20, 40 only with the analytic backend against NumPy and MuJoCo C (the
 two backends agree at n ≤ 10 here; at n = 20 they were measured within 6e-7). Jitted

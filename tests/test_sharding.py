@@ -8,7 +8,7 @@ line world in batches of 4 (no padding) and 6 (padded to 8) is compared run by r
 (per-device programs differ from the one batched program in their batch size). A cheap
 stand-in run (`_toy_train`: a LAPACK solve and a run-dependent while loop, compiled in a
 fraction of a second) checks the layout, a device subset (4 runs on 3 devices, padded to
-6) in both per-device modes, and the docs/scaling.md recipe for several hosts: two
+6) in both per-device modes, and the docs/guide/sweeps_and_scaling.md recipe for several hosts: two
 processes of two CPU devices each, joined by `jax.distributed.initialize`, gather the
 same results.
 """
@@ -145,7 +145,7 @@ def test_sharded_sweeps_equal_the_unsharded_sweep_on_four_cpu_devices():
 
 
 def _process_child(process_id: int, port: int) -> dict:
-  """One of two processes (2 CPU devices each) of docs/scaling.md's multi-host recipe."""
+  """One of two processes (2 CPU devices each) of docs/guide/sweeps_and_scaling.md's multi-host recipe."""
   jax.config.update("jax_num_cpu_devices", 2)
   jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU cross-process gathers
   jax.distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processes=2, process_id=process_id)

@@ -45,7 +45,7 @@ framework (they change how the regression is solved, never the target OΨ_k):
   - `target_clip`: > 0 clips z to ±target_clip (outliers of the normalised target; 0 = off).
 The metrics ``target_std``, ``action_gap`` and ``action_gap_max`` show the growth per
 iteration; ``fit_rmse`` (raw units) against ``target_std`` shows whether the regression
-keeps up. docs/deep_dpp.md has the measured comparison that chose the defaults.
+keeps up. docs/results/deep_dpp.md has the measured comparison that chose the defaults.
 
 No flax: the network is one small MLP (a list of (W, b) pairs and a loop of
 `x @ W + b`), which does not justify a dependency; plain pytrees also checkpoint and vmap
@@ -497,7 +497,7 @@ def deep_dpp(spec: EnvSpec, *, hidden=(64, 64), optimizer=None, steps: int = 100
              optimizer_name: str | None = None, **options) -> Learner:
   """Deep DPP: Ψ an MLP regressed on OΨ_k (eq. 3.17) over the reused samples.
 
-  The defaults are the ones chosen on the 5-DOF reacher's tuning seeds (docs/deep_dpp.md):
+  The defaults are the ones chosen on the 5-DOF reacher's tuning seeds (docs/results/deep_dpp.md):
   1000 Adam steps of 256 rows per iteration on normalised targets, squared error.
 
   Args:

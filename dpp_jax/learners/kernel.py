@@ -75,7 +75,7 @@ From the thesis's text to the code, and what was a choice:
   - Choice: "dpp" with "iterative" (Ψ_{k+1} = Ψ_k + β(ridge(OΨ_k) − Ψ_k)) is allowed
     for completeness of the 2×2; no factory names it and the thesis does not test it.
   - Choices the thesis leaves open for KDPP (ridge form, prior, Gram update, bandwidths)
-    are options here and are discussed in docs/algorithms.md.
+    are options here and are discussed in docs/reference/algorithms.md.
 """
 
 from __future__ import annotations
@@ -100,8 +100,8 @@ from dpp_jax.solvers import HIGHEST, Solution, prefix_masked_solve
 Target = Literal["dpp", "greedy"]
 Update = Literal["one_shot", "iterative"]
 TARGETS = ("dpp", "greedy")
-CPU_COLUMN_BLOCK = 128  # KernelConfig.column_block=None on the CPU backend (docs/benchmarks.md)
-CPU_CHUNK_BATCHES = 2  # KernelConfig.chunk_batches=None on the CPU backend (docs/benchmarks.md)
+CPU_COLUMN_BLOCK = 128  # KernelConfig.column_block=None on the CPU backend (docs/reference/performance.md)
+CPU_CHUNK_BATCHES = 2  # KernelConfig.chunk_batches=None on the CPU backend (docs/reference/performance.md)
 SUCCESSOR_GATHER = 8  # successor_rows: at most 1/8 of a chunk's next states are computed by a gather
 CROSS_PRECISIONS = {"highest": jax.lax.Precision.HIGHEST, "high": jax.lax.Precision.HIGH,
                     "default": jax.lax.Precision.DEFAULT}  # KernelConfig.cross_precision
@@ -142,7 +142,7 @@ class KernelConfig:
       with one more pass over them per window. 32 (64 before session 16): late in a run
       an iteration adds a few entries and the window's width is its cost (fit 237 → 201
       ms at 5 DOF, iteration 50), early at 40 DOF it adds hundreds and each window is a
-      pass (±7 % against 64 there; 16 was 11 % slower); docs/benchmarks.md.
+      pass (±7 % against 64 there; 16 was 11 % slower); docs/reference/performance.md.
     column_block: the kernel rows and the sample sums over them (Ψ at the reused
       samples, the Gram's new rows and columns, LSTD-Q's cross term) are computed in
       blocks of this many dictionary slots, and only over the blocks that hold entries
@@ -152,7 +152,7 @@ class KernelConfig:
       width used is the largest divisor of C not above it (`column_block`); 0, or a C
       without a divisor of at least a quarter of it, computes all C slots at once (the
       unused ones are zero either way). None (default): 128 on the CPU, 0 on a GPU or
-      TPU, as measured (docs/benchmarks.md: a fit at n = 5 2.3× faster on this project's
+      TPU, as measured (docs/reference/performance.md: a fit at n = 5 2.3× faster on this project's
       CPU; 100 runs on one H100 1.2× slower at n = 5 and 1.9× at n = 40 with the blocks,
       where one wide product beats a loop of narrow ones). Not in the thesis: a cost
       choice, exact up to float rounding (tests/test_kdpp.py).
@@ -164,7 +164,7 @@ class KernelConfig:
       batch of runs, and a chunk past the filled rows computes on padding. None
       (default): 2 on the CPU (chunks of 1000 rows at 5 and 10 DOF: fits 10–20 % faster
       than one batch and than 2000 rows, whose [rows, C] chunk no longer stays in cache;
-      docs/benchmarks.md), 1 on a GPU or TPU. Exact up to float rounding (the order of
+      docs/reference/performance.md), 1 on a GPU or TPU. Exact up to float rounding (the order of
       the sums).
     successor_rows: a rollout's steps are stored in order, so the next state s'_n of a
       sample is the state s_{n+1} of the next row for all but a rollout's last step.
@@ -174,7 +174,7 @@ class KernelConfig:
       for the whole batch under `vmap`, `batching.uniform_cond`); samples in any other
       order are computed as they are. Nearly halves the sums' kernel evaluations (the
       5-DOF fit at iteration 50: 123 → 90 ms on this project's CPU; 100 runs at 10 DOF on
-      one H100: 0.55 → 0.41 s for 10 iterations; docs/benchmarks.md). True by default;
+      one H100: 0.55 → 0.41 s for 10 iterations; docs/reference/performance.md). True by default;
       False computes every next state's row. Exact up to float rounding (a row of a
       product may round differently from the same row in another).
     cross_precision: the precision of LSTD-Q's cross term ΦᵀΦ'_π (KLSPI), the one
@@ -182,8 +182,8 @@ class KernelConfig:
       float64 under x64), ``"high"`` (on a GPU three bf16 passes, bf16×3) or
       ``"default"`` (one TF32 pass on a GPU). On the CPU all three are float32. The other
       products stay at the highest precision: the Gram enters every solve, whose systems
-      are nearly singular (docs/results.md: float32 rounding alone made KDPP diverge on
-      the GPU). Measured on one H100 at n = 40, C = 4096 (docs/benchmarks.md): "high" and
+      are nearly singular (docs/results/chapter5.md: float32 rounding alone made KDPP diverge on
+      the GPU). Measured on one H100 at n = 40, C = 4096 (docs/reference/performance.md): "high" and
       "default" make the product 2.5× faster, and its error of 4e-5 moves the LSTD-Q
       solution's Q by 94 % of its range, so "highest" stays the default.
     regularizer: the scale λ of the ridge term. ``"sigma2_n"``: λ = σ²·N, Alg. 4 line 13
@@ -191,7 +191,7 @@ class KernelConfig:
       5.1–5.3 print it ([K + σ²I]⁻¹). The thesis writes both; with σ = 0.1 and N = 25 000
       reused samples they differ by a factor N (λ = 250 against 0.01), which is the
       difference between a fit shrunk to the prior and a near-interpolation
-      (docs/results.md, the reading study).
+      (docs/results/chapter5.md, the reading study).
     ridge_centre: what the ridge term pulls α towards. ``"zero"``: λ·αᵀPα, as eqs.
       3.23 and 5.1–5.3 print it: every refit shrinks the whole accumulated Ψ_k (whose
       action gaps grow ~k-fold) towards the prior where the samples do not pin it down.
@@ -200,7 +200,7 @@ class KernelConfig:
       OΨ_k − Ψ_k added to Ψ_k, so each iteration's fit error is an error of that
       iteration's increment — the ε_k of approximate DPP's error propagation (§3.2),
       which DPP averages — rather than of the whole Ψ_{k+1}. Not in the thesis (a
-      library option; docs/results.md measures it).
+      library option; docs/results/chapter5.md measures it).
     buckets: the smallest capacity bucket (0: none). The training loop (`train.loop_run`)
       runs the iterations at capacity c = buckets·4^k (`capacity_ladder`) while every
       run's dictionary fits in c (under `jax.vmap`, the batch's largest); an iteration
@@ -213,7 +213,7 @@ class KernelConfig:
       (`resize_state`). Each bucket is one more copy of the iteration in the compiled
       program, so the default (1024) buckets only the n ≥ 20 presets' C = 4096 (ladder
       1024, 4096): at C = 1024 a 256 bucket saves ~0.08 s per iteration and run at 2 DOF
-      (docs/benchmarks.md) and costs a second copy to compile (33 → 147 s for the README's
+      (docs/reference/performance.md) and costs a second copy to compile (33 → 147 s for the README's
       main job), which pays only for long or wide sweeps (``buckets=256``). `fit` itself
       always works at the capacity it was built for.
     min_pivot_ratio: the solve's acceptance test beyond finiteness
@@ -223,7 +223,7 @@ class KernelConfig:
       where the CPU's fails and moves to 1e-5–1e-4; the runs whose targets then diverged
       took jitter 0 far more often. Measured as an intervention (C = 2048, 25 runs): a floor
       of 1e-6 leaves 24 of 25 runs diverging and 1e-5 leaves 8, where float64 leaves none
-      (docs/results.md, "What makes the full dictionaries diverge"). A library option, not
+      (docs/results/chapter5.md, "What makes the full dictionaries diverge"). A library option, not
       in the thesis.
   """
 
@@ -496,7 +496,7 @@ def filled_left_product(ks: KernelSpec, lhs, phi, size):
   """[M, C] lhs [M, N] @ phi [N, C] over the column blocks holding the first `size` slots
   (phi is 0 beyond them, and so is the product). A window of new Gram columns is written
   subᵀΦ this way, not Φᵀsub: the transposed-operand product is 2–3× slower on XLA's CPU
-  backend (docs/benchmarks.md)."""
+  backend (docs/reference/performance.md)."""
   width = column_block(ks)
   if width == ks.capacity:
     return jnp.matmul(lhs, phi, precision=HIGHEST)
@@ -690,7 +690,7 @@ def accumulate_chunk(ks: KernelSpec, grown: KernelState, k_a, rows: Transitions,
   phi = ks_tm1 * k_a[:, rows.action].T  # [B, C] φ(x_n) = k_s(s_n, D_s)·k_a(a_n, D_a)
   phi_w = phi * valid[:, None]
   # Sums over samples of a vector times φ are written vᵀΦ: XLA's CPU backend compiles Φᵀv of
-  # a [B, C] Φ to a naive loop over the transpose, 10–30× slower here (docs/benchmarks.md).
+  # a [B, C] Φ to a naive loop over the transpose, 10–30× slower here (docs/reference/performance.md).
   if ks.lstd:
     greedy = jnp.argmax(f_t, axis=1)  # π_k(s'_n), ties to the lowest index
     phi_next = ks_t * k_a[:, greedy].T

@@ -4,7 +4,7 @@ LSTD-Q's cross term ΦᵀΦ'_π sums φ(s_n, a_n) φ(s'_n, π_k(s'_n))ᵀ over e
 A sample whose greedy action π_k(s'_n) equals π_{k−1}(s'_n) contributes what it did at the
 previous iteration (kernel values between fixed points never change), so the share of
 samples whose greedy action changed bounds what an incremental cross term would save
-(docs/benchmarks.md, "KLSPI's cross term"). One run, iteration by iteration:
+(docs/reference/performance.md, "KLSPI's cross term"). One run, iteration by iteration:
 
   python -m scripts.probes.klspi_churn --dof 5 --iterations 15
 """

@@ -1,7 +1,7 @@
 """A vmapped hyperparameter search for KDPP on the bottle cap (§5.3.1).
 
 `cap_study.py` runs the thesis's settings, which learn nothing on our cap model
-(docs/results_hand.md, "Why KDPP learns nothing here"). This script asks which settings
+(docs/results/hand.md, "Why KDPP learns nothing here"). This script asks which settings
 do: every configuration × seed is one run of ONE ``jax.jit(jax.vmap(train))`` call, and
 it prints, per configuration, the greedy test's cap rotation (best over the iterations,
 at the last iteration) and the success rate (≥ 120°).

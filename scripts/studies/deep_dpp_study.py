@@ -11,7 +11,7 @@ were chosen on:
   #    that were best on seeds 0-3 (success ever, then success at the last iteration)
   python -m scripts.studies.deep_dpp_study compare --dofs 5,10 --learning-rate deep_dpp=3e-3,deep_fqi=1e-3 --out docs/results/deep/compare
   # 3. the bottle cap with touch (32-D, 625 actions; §5.3.1's T = 10, I = 10, J = 50) on the
-  #    seeds 5-9 that KDPP's cap search held out (docs/results_hand.md), η = η_explore = 10
+  #    seeds 5-9 that KDPP's cap search held out (docs/results/hand.md), η = η_explore = 10
   #    as found for KDPP there; the deep settings are step 1's, unchanged
   python -m scripts.studies.deep_dpp_study cap --seeds 5-9 --out docs/results/deep/cap
   # 4. speed and memory at n = 40 (the thesis's I = 10, J = 100): 1 and 100 vmapped runs
@@ -19,7 +19,7 @@ were chosen on:
 
 Every cell is one vmapped call over seeds (and learning rates); the wall time per
 iteration is the compiled call's time (compilation apart) divided by T, for the whole
-batch of seeds. KDPP uses the library's `default` preset (docs/results.md); the deep
+batch of seeds. KDPP uses the library's `default` preset (docs/results/chapter5.md); the deep
 learners use the preset's η, η_explore and γ and their own `DeepConfig`.
 """
 
@@ -43,7 +43,7 @@ from scripts.studies.tables import device_name, plot_learning_curves, summarise_
 from dpp_jax.sweep import make_sweep, timed_sweep  # noqa: E402
 from dpp_jax.train import make_train  # noqa: E402
 
-# Tuning variants: name -> DeepConfig overrides (docs/deep_dpp.md discusses them).
+# Tuning variants: name -> DeepConfig overrides (docs/results/deep_dpp.md discusses them).
 VARIANTS = {
   "norm+mse": dict(steps=200),  # per-iteration target normalisation, squared error
   "raw+mse": dict(target_norm="none", steps=200),  # the raw targets
@@ -228,7 +228,7 @@ def cap_study(args):
   rows, all_metrics, labels = [], {}, []
   _print_header()
   for algo in args.algos.split(","):
-    if algo == "kdpp":  # the searched cap setting (docs/results_hand.md): default preset, ρ_s = 2, C = T·I·J
+    if algo == "kdpp":  # the searched cap setting (docs/results/hand.md): default preset, ρ_s = 2, C = T·I·J
       learner, hp = kdpp(env.spec, **cap.learner_settings("default", cfg)), base
     else:
       rate = dict(pair.split("=") for pair in args.learning_rate.split(","))[algo]
@@ -319,7 +319,7 @@ def main(argv=None):
   c.add_argument("--iterations", type=int, default=30)
   c.add_argument("--algos", default="deep_dpp,kdpp,deep_fqi")
   c.add_argument("--learning-rate", default="deep_dpp=3e-3,deep_fqi=1e-3",
-                 help="per deep learner, ALGO=RATE,... (default: the tuned ones, docs/deep_dpp.md)")
+                 help="per deep learner, ALGO=RATE,... (default: the tuned ones, docs/results/deep_dpp.md)")
   c.add_argument("--deep-steps", type=int, default=1000, help="optimiser steps per iteration of the deep learners")
   c.add_argument("--out", default="docs/results/deep/compare")
   k = sub.add_parser("cap", help="the bottle cap with touch: the deep learners (and kdpp if asked)")

@@ -18,7 +18,7 @@ learner, runs the repetitions and prints.
 
 Sizes. The active set's capacity must hold the distinct NNS centres of one iteration's
 250 samples, up to 250·P_NNS = 125000 at P_NNS = 500 (the thesis averaged 51606; on our
-samples 70000–92500, docs/results_hand.md), and `dpp_jax.learners.ludpp` solves the active
+samples 70000–92500, docs/results/hand.md), and `dpp_jax.learners.ludpp` solves the active
 block in primal form: a [cap, cap] Gram, its masked copy and its Cholesky factor (3 × 39 GB
 and ~3e14 flop per fit at cap = 98304), which is GPU work, one repetition at a time
 (``--sequential``). ``--small`` (the CPU version) keeps every thesis setting but

@@ -43,7 +43,7 @@ iteration's policy with a greedy rollout of --test-steps steps from the determin
 start (`scripts.studies.evaluation.train_with_test`); ``test_reward`` and ``success`` below are
 that test's.
 
-Settings the thesis leaves open and what is used (docs/results_linear.md discusses them):
+Settings the thesis leaves open and what is used (docs/results/chapters3_4.md discusses them):
 σ = "α = 0.01" of §3.3/§4.2.1; η_explore = 0.01 in §4.2.1 (it gives η = 1e-4 and "β =
 0.01"); 10×50 samples per iteration on the 2- and 3-DOF reacher ("10 samples/iteration";
 10×50 is stated for 4 DOF); relative joint angles; analytic kinematics (equal to

@@ -1,7 +1,7 @@
 """KDPP on the n-DOF reacher with a named preset: success rate, first success, dictionary size.
 
 One vmapped call per (n, angle convention) over S seeds; prints a table and writes it as
-JSON (and a learning-curve figure per n) for docs/results.md.
+JSON (and a learning-curve figure per n) for docs/results/chapter5.md.
 
   python -m scripts.studies.reacher_study --dofs 2,5,10 --seeds 10 --preset thesis --angles relative,absolute
 """

@@ -4,7 +4,7 @@ Runs the grid given on the command line (every combination × seeds) as one vmap
 program per static configuration (capacity, ridge form, centring), and prints a table
 sorted by success rate: "ever" (any iteration's greedy test succeeded) and "final"
 (the last iteration's did). Used to find the library's default settings
-(docs/results.md records the runs).
+(docs/results/chapter5.md records the runs).
 
   python -m scripts.studies.tune_kdpp --dof 5 --state-bandwidth 0.5,1,2 --eta-explore 0.01,0.1 --seeds 3
 """
