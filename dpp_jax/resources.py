@@ -1,7 +1,7 @@
 """Memory a run needs, estimated before anything is allocated.
 
-A run that cannot fit fails late and badly: ``--capacity 100000000`` (a 10^8 × 10^8
-Gram matrix) sits at 0 % CPU in the allocator, ``-T 1000000000`` dies with
+A run that cannot fit fails late and badly: a 10^8-slot dictionary (a 10^8 × 10^8 Gram
+matrix) stalls in the allocator, and a buffer of 10^9 iterations dies with
 RESOURCE_EXHAUSTED after the setup. `estimate_run_bytes` counts the arrays whose size
 the static settings fix, per run:
 

@@ -218,8 +218,8 @@ def batch_metrics(batch: Transitions, rows: Transitions, valid) -> dict:
 
 # How far past `Learner.target_range` a target may lie before the run counts as diverged: the
 # range's R is the largest |r| seen so far (not the supremum), and an approximate iterate
-# overshoots by its fit error; both are far below 10×. A diverged KDPP run measured at
-# 40 DOF had targets 10⁶× outside (docs/results/deep_dpp.md).
+# overshoots by its fit error; both are far below 10×, while a diverged run's targets lie
+# orders of magnitude outside (docs/results/deep_dpp.md).
 DIVERGENCE_FACTOR = 10.0
 
 

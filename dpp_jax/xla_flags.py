@@ -5,7 +5,7 @@ it, below) do. A program that builds MJX environments itself calls it first.
 
 `--xla_cpu_use_fusion_emitters=false`: with the fusion emitters on (jax 0.10 CPU), deep
 kinematic chains compiled to code whose run time grew roughly exponentially with the
-chain length (n = 10 reacher kinematics: 6.9 s per call instead of 0.44 ms). The flag is
+chain length (docs/reference/design_notes.md). The flag is
 appended to any user-given ``XLA_FLAGS``; set ``DPP_JAX_KEEP_XLA_FLAGS=1`` to opt out.
 It only takes effect if imported before the first JAX computation. jaxlib 0.11 no
 longer knows the flag (and aborts on unknown XLA flags), so it is set for older jaxlibs only.
@@ -21,7 +21,7 @@ _CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
 def configure_cpu() -> None:
   """Sets the environment variables below (idempotent; a no-op once set or opted out)."""
   # jaxlib's CPU Cholesky/LU run on OpenBLAS, whose threads fight XLA's own on small
-  # machines (a 363×363 Cholesky: 0.48 s with default threads, 0.8 ms with one).
+  # machines (docs/reference/design_notes.md).
   os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
   if os.environ.get("DPP_JAX_KEEP_XLA_FLAGS") or not _jaxlib_before(0, 11):
     return

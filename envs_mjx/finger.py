@@ -83,9 +83,8 @@ Scaling for kernels and RBF grids (``spec.obs_scale``, ``obs_low``/``obs_high``)
 dimension's bounds map onto a span of π/2, the joints' range in radians, so a grid of 3
 centres per dimension has the same spacing π/4 on each and one RBF width (thesis
 ξ = 0.5) means the same everywhere: θ ∈ [0, π/2] rad (scale 1), θ̇ ∈ [−5, 5] rad/s
-(scale 20/π ≈ 6.37; under uniformly random actions, 256 rollouts × 50 steps from the
-start state, |θ̇| at the step ends stayed below 4.6 rad/s, 99.9 % below 4.2 rad/s:
-``scripts/bench/bench_finger.py --velocity-stats``),
+(scale 20/π ≈ 6.37, wider than the velocities uniformly random actions reach:
+docs/results/hand.md, ``scripts/bench/bench_finger.py --velocity-stats``),
 P ∈ [100, 300] kPa (scale 400/π ≈ 127 kPa). Observations are not clipped to these
 bounds (they only place the grid).
 
@@ -103,8 +102,8 @@ order), neutral pose, start state, target, reward scale, and the joints' damping
 armature, which replace the MJCF's in the `mjx.Model` at each step (so they can be swept
 or randomised). Static (constructor): timestep, control period, action time.
 
-Call the methods under `jax.jit` (eager calls dispatch hundreds of small ops). On this
-CPU a step compiles in ~10–15 s. Dtypes: float32 by default, float64 under
+Call the methods under `jax.jit` (eager calls dispatch hundreds of small ops; a step's
+compile time is in docs/results/hand.md). Dtypes: float32 by default, float64 under
 ``jax_enable_x64`` (the MJX model is built per dtype and cached).
 """
 

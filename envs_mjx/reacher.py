@@ -55,9 +55,9 @@ Kinematics backend (``kinematics=``): ``"mjx"`` (default) runs `mujoco.mjx.kinem
 an `mjx.Data` with ``qpos`` set and reads ``site_xpos`` of the end-effector site;
 ``"analytic"`` is the closed-form planar forward kinematics with cumulative angles,
 p = (1/n)·Σ_i (cos φ_i, sin φ_i), φ = cumsum(θ) (relative) or θ (absolute). Both agree
-(tests: within 1e-5 of each other, of float64 NumPy and of MuJoCo C). On the CPU the
-analytic one is 10–40× faster and compiles in well under a second, where
-`mjx.kinematics` takes seconds at n = 10 and tens of seconds at n = 40.
+(tests: within 1e-5 of each other, of float64 NumPy and of MuJoCo C). The analytic one
+is a few elementwise operations, so it runs and compiles much faster than
+`mjx.kinematics`, whose compile time grows with n (docs/reference/design_notes.md).
 
 Call the methods under `jax.jit`: with the MJX backend, eager (op-by-op) calls of `reset`,
 `step` or `end_effector` dispatch hundreds of small ops and take seconds.

@@ -17,8 +17,8 @@ Conventions:
     (i + j = k) keeps the two previous diagonals, computes each diagonal's local costs on
     the fly and never forms the [Tq, T] matrix (1000 queries × 500 × 500 would be 1 GB).
     Every cell of a diagonal depends only on the two before it, so each step is one
-    elementwise update over Tq cells (2.7× faster on CPU than a scan over rows with an
-    associative scan along each row, for 1000 queries of 500 steps).
+    elementwise update over Tq cells, cheaper than a scan over rows with an associative
+    scan along each row (docs/results/appendix_a.md, "Speed").
 """
 
 from __future__ import annotations
