@@ -5,20 +5,20 @@ The public API; internals may move. No MuJoCo here: environments live in `envs_m
 
 import importlib.metadata
 
-from dpp_jax import operators, tabular  # noqa: E402
-from dpp_jax.xla_flags import configure_cpu  # noqa: E402
-from dpp_jax.buffer import Buffer, Transitions, buffer_add, buffer_init  # noqa: E402
-from dpp_jax.dictionary import (  # noqa: E402
+from dpp_jax import operators, tabular
+from dpp_jax.xla_flags import configure_cpu
+from dpp_jax.buffer import Buffer, Transitions, buffer_add, buffer_init
+from dpp_jax.dictionary import (
   KernelDictionary,
   ald_scores,
   dictionary_features,
   dictionary_init,
   dictionary_insert,
 )
-from dpp_jax.env import Env, EnvSpec, Recipe  # noqa: E402
-from dpp_jax.hparams import HParams, validate_hparams  # noqa: E402
-from dpp_jax.kernels import gaussian_kernel, gaussian_kernel_matrix  # noqa: E402
-from dpp_jax.learners import (  # noqa: E402
+from dpp_jax.env import Env, EnvSpec, Recipe
+from dpp_jax.hparams import HParams, validate_hparams
+from dpp_jax.kernels import gaussian_kernel, gaussian_kernel_matrix
+from dpp_jax.learners import (
   KDPPConfig,
   KDPPState,
   KernelConfig,
@@ -30,7 +30,7 @@ from dpp_jax.learners import (  # noqa: E402
   klspi,
   make_learner,
 )
-from dpp_jax.operators import (  # noqa: E402
+from dpp_jax.operators import (
   bellman_error,
   boltzmann_softmax,
   dpp_target,
@@ -38,12 +38,12 @@ from dpp_jax.operators import (  # noqa: E402
   scaled_log_sum_exp,
   softmax_policy,
 )
-from dpp_jax.checkpoint import Checkpointer, train_with_checkpoints  # noqa: E402
-from dpp_jax.host import GymnasiumHostEnv, HostEnv, HostLoopError, HostTrainer, make_host_trainer  # noqa: E402
-from dpp_jax.recipe import Setup, from_recipe, recipe_of  # noqa: E402
-from dpp_jax.sharding import batch_mesh, gather_to_host, run_sharded_sweep, shard_runs  # noqa: E402
-from dpp_jax.sweep import Sweep, make_sweep, run_sweep, select_run  # noqa: E402
-from dpp_jax.train import TrainConfig, Trainer, TrainState, make_train, make_trainer, rollout  # noqa: E402
+from dpp_jax.checkpoint import Checkpointer, train_with_checkpoints
+from dpp_jax.host import GymnasiumHostEnv, HostEnv, HostLoopError, HostTrainer, make_host_trainer
+from dpp_jax.recipe import Setup, from_recipe, recipe_of
+from dpp_jax.sharding import batch_mesh, gather_to_host, run_sharded_sweep, shard_runs
+from dpp_jax.sweep import Sweep, make_sweep, run_sweep, select_run
+from dpp_jax.train import TrainConfig, Trainer, TrainState, make_train, make_trainer, rollout
 
 try:
   __version__ = importlib.metadata.version("dpp-jax")

@@ -385,7 +385,7 @@ def abort(loop: HostLoop, state: TrainState, k: int, where: dict, error: BaseExc
   if loop.safety_stop is not None:
     try:
       loop.safety_stop()
-    except Exception as stop_error:  # noqa: BLE001 - report, keep the original error
+    except Exception as stop_error:  # report it, keep the original error
       message += f"; the safety stop itself raised {type(stop_error).__name__}: {stop_error}"
   if not isinstance(error, Exception):  # KeyboardInterrupt, SystemExit: keep their type
     error.add_note(message)
@@ -414,7 +414,7 @@ def run_iteration(loop: HostLoop, state: TrainState, hparams: HParams, callback:
     new_state, fit_metrics = loop.fit(state, hparams, batch, next_key)
     where["phase"] = "test"
     test_reward = greedy_test_rollout(loop, new_state.learner_state, hparams, where)
-  except BaseException as error:  # noqa: BLE001 - re-raised by abort
+  except BaseException as error:  # re-raised by abort
     abort(loop, state, k, where, error)
   metrics = host_metrics(fit_metrics, test_reward, loop.spec, k, loop.dtype)
   if callback is not None:

@@ -43,16 +43,16 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
-ArrayLike = Any
 
 
 class HParams(NamedTuple):
   """Dynamic hyperparameters (each a scalar, or batched along leading axes for sweeps).
 
-  The defaults are the library's working KDPP settings for the reacher (`presets.
-  default_preset`; docs/results/chapter5.md); `presets.thesis_preset` has the thesis's §5.2.1
-  values (σ = 0.1, TOL = 0.025, η = η_explore = 0.01).
+  The defaults are a neutral starting point for a new environment, not a recipe for any
+  task: the settings that learn a task are its environment's (`env.recipe()`,
+  `dpp_jax.from_recipe`), and `env.recipe("thesis")` has the values the thesis states.
 
   Attributes:
     eta: η > 0, inverse temperature of the KL term (eqs. 3.2, 3.14–3.17).

@@ -96,7 +96,7 @@ def available_bytes(device=None) -> tuple[int | None, str]:
   if getattr(device, "platform", "cpu") != "cpu":
     try:
       stats = device.memory_stats() or {}
-    except Exception:  # noqa: BLE001 -- backends without memory_stats raise various errors
+    except Exception:  # backends without memory_stats raise various errors
       stats = {}
     if "bytes_limit" in stats:
       return int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0)), f"{device.device_kind} memory"
@@ -134,7 +134,7 @@ def compiled_memory_bytes(compiled) -> dict:
   backend gives none."""
   try:
     mem = compiled.memory_analysis()
-  except Exception:  # noqa: BLE001 - not every backend implements it
+  except Exception:  # not every backend implements it
     return {}
   if mem is None:
     return {}

@@ -16,7 +16,7 @@ import io  # noqa: E402
 # mujoco.mjx prints "Failed to import warp" on stdout when the optional MuJoCo Warp
 # backend is absent; we never use it, so keep that line out of our users' output.
 with contextlib.redirect_stdout(io.StringIO()):
-  from mujoco import mjx  # noqa: E402, F401
+  from mujoco import mjx  # noqa: F401
 
 from envs_mjx.bottle_cap import BottleCap, BottleCapParams, BottleCapState, bottle_cap_mjcf  # noqa: E402
 from envs_mjx.finger import Finger, FingerParams, FingerState, finger_mjcf  # noqa: E402
