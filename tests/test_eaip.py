@@ -9,7 +9,8 @@ import jax.numpy as jnp
 
 import dpp_jax.eaip as E
 from dpp_jax.eaip import api, dmp, dtw, ip
-from scripts.studies.eaip import study, toy
+from scripts.studies.eaip import study
+from dpp_jax.eaip import toy
 
 mp_dmp = pytest.importorskip("movement_primitives.dmp._dmp")
 mp_ft = pytest.importorskip("movement_primitives.dmp._forcing_term")

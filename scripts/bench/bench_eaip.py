@@ -16,7 +16,7 @@ import jax
 import numpy as np
 
 import dpp_jax.eaip as eaip
-from scripts.studies.eaip import toy
+from dpp_jax.eaip import toy
 
 
 def _best(fn, reps):

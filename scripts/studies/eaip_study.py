@@ -3,7 +3,7 @@
   python -m scripts.studies.eaip_study --out docs/results/eaip
 
 Prints the mean DTW error per observed length (Fig. A-4) and writes fig_a2.png, fig_a3.png,
-fig_a4.png and results.json under --out. Data: `scripts.studies.eaip.toy` (stand-ins for the
+fig_a4.png and results.json under --out. Data: `dpp_jax.eaip.toy` (stand-ins for the
 thesis's hand-drawn trajectories); evaluation: `scripts.studies.eaip.study`.
 """
 
@@ -14,7 +14,8 @@ import time
 
 
 import dpp_jax.eaip as eaip
-from scripts.studies.eaip import plots, study, toy
+from dpp_jax.eaip import toy
+from scripts.studies.eaip import plots, study
 
 
 def main():

@@ -6,7 +6,7 @@ from typing import Sequence
 
 import numpy as np
 
-from scripts.studies.eaip import toy
+from dpp_jax.eaip import toy
 
 
 def _rectangles(ax, heights: Sequence[float], labels: Sequence[str]):
