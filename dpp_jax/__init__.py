@@ -40,6 +40,15 @@ from dpp_jax.checkpoint import Checkpointer, train_with_checkpoints  # noqa: E40
 from dpp_jax.host import GymnasiumHostEnv, HostEnv, HostLoopError, HostTrainer, make_host_trainer  # noqa: E402
 from dpp_jax.presets import get_preset  # noqa: E402
 from dpp_jax.sharding import batch_mesh, gather_to_host, run_sharded_sweep, shard_runs  # noqa: E402
+from dpp_jax.success import (  # noqa: E402
+  GroupDistribution,
+  binomial_interval,
+  cumulative_success,
+  first_success,
+  group_success_distribution,
+  success_ever,
+  success_summary,
+)
 from dpp_jax.sweep import Sweep, make_sweep, run_sweep, select_run  # noqa: E402
 from dpp_jax.train import TrainConfig, Trainer, TrainState, make_train, make_trainer, rollout  # noqa: E402
 
@@ -49,23 +58,28 @@ __all__ = [
   "ald_scores",
   "batch_mesh",
   "bellman_error",
+  "binomial_interval",
   "boltzmann_softmax",
   "Buffer",
   "buffer_add",
   "buffer_init",
   "Checkpointer",
   "configure_cpu",
+  "cumulative_success",
   "dictionary_features",
   "dictionary_init",
   "dictionary_insert",
   "dpp_target",
   "Env",
   "EnvSpec",
+  "first_success",
   "gather_to_host",
   "gaussian_kernel",
   "gaussian_kernel_matrix",
   "get_preset",
   "greedy_action",
+  "group_success_distribution",
+  "GroupDistribution",
   "GymnasiumHostEnv",
   "HostEnv",
   "HostLoopError",
@@ -94,6 +108,8 @@ __all__ = [
   "select_run",
   "shard_runs",
   "softmax_policy",
+  "success_ever",
+  "success_summary",
   "Sweep",
   "tabular",
   "train_with_checkpoints",

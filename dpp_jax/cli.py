@@ -47,6 +47,7 @@ from dpp_jax.presets import default_preset_name, env_preset, library_default_pre
 from dpp_jax.progress import LinePrinter, ProgressBar, wants_bar  # noqa: E402
 from dpp_jax.resources import check_run_fits  # noqa: E402
 from dpp_jax.results import metrics_rows, plot_learning_curves, write_csv, write_json  # noqa: E402
+from dpp_jax.success import first_success, success_ever, success_summary  # noqa: E402
 from dpp_jax.sweep import SEED_LIMIT, make_sweep  # noqa: E402
 from dpp_jax.train import DIVERGENCE_FACTOR, TrainConfig, make_trainer  # noqa: E402
 
@@ -414,8 +415,7 @@ def _train(args, run: _Run, trainer, chunk, checkpointer, meta, resumed):
 def _summary(args, run: _Run, metrics, seconds, checkpointer, resumed) -> dict:
   """summary.json's content: the run's configuration and its success rates."""
   learner, success = run.learner, np.asarray(metrics["success"], bool)
-  ever = success.any(axis=1)
-  first = np.where(ever, success.argmax(axis=1), -1)
+  ever, first = success_ever(success), first_success(success)
   summary = {
     "algo": learner.name, "env": run.env.spec.name, "preset": _preset_name(args),
     "train_config": dataclasses.asdict(run.train_cfg), "learner_config": dataclasses.asdict(learner.config),
@@ -428,6 +428,9 @@ def _summary(args, run: _Run, metrics, seconds, checkpointer, resumed) -> dict:
     "iterations_done": int(seconds.shape[0]),
     "checkpoint_dir": None if checkpointer is None else checkpointer.directory,
     "resumed_from": None if resumed is None else resumed.step,
+    # The thesis's statistic beside ours: its curve under the stopping protocol, the pooled
+    # rate's interval and the band of 10-run rates (dpp_jax.success).
+    "success_statistics": success_summary(metrics),
   }
   if "best_success" in metrics:
     summary["best_policy_success_final_rate"] = float(np.asarray(metrics["best_success"], bool)[:, -1].mean())
@@ -457,6 +460,11 @@ def _report(args, run: _Run, summary: dict, stopped) -> int:
   print(f"dpp-train: success ever {summary['success_ever_rate']:.0%}, at the final iteration "
         f"{summary['success_final_rate']:.0%}; wrote {args.out}/metrics.csv, learning_curve.png and "
         f"summary.json ({summary['seconds']:.1f}s)")
+  stats = summary["success_statistics"]
+  if stats["group_band"] is not None:
+    low, high = stats["group_band"]
+    print(f"dpp-train: a group of {stats['group']} of these runs (the thesis's repetitions) succeeds "
+          f"in {stats['group_median']:.0%} (median; 10-90 % band {low:.0%}-{high:.0%})")
   if "best_policy_success_final_rate" in summary:
     print(f"dpp-train: the best-policy snapshot (--keep-best, TrainState.best) succeeds in "
           f"{summary['best_policy_success_final_rate']:.0%} of runs at the last iteration")
