@@ -6,8 +6,11 @@ at each fingertip reports pressure in four zones (up, down, left, right) normali
 [0, 1]; per finger 3 × [θ, θ̇, P_1, P_2] + 4 touch = 16 dimensions, 32 for both (24
 without touch, "KDPP successfully learned ... both the 24 dimensional state (without
 tactile sensing) and 32 dimensional state"); 625 actions that "limit one joint in each
-finger to inflate/deflate at each time step"; each action lasts 0.25 s; the fingers start
-"close to the bottle cap"; a high reward when the cap unscrews.
+finger to inflate/deflate at each time step"; "The control loop runs at 1.25Hz while each
+action operates for 0.25 seconds"; the fingers start "close to the bottle cap"; a high
+reward when the cap unscrews, the test reward being the marker's vertical travel in the
+Kinect's image ("R_test = (Y_start − Y_end)", success "R_test ≥ 18, when the cap has
+rotated more than 120°").
 
 Fingers (our choice). Two copies of the first-finger ("ff") chain of the Shadow hand of
 gymnasium-robotics 1.4.2 (``hand/robot.xml``, ``shared.xml``; the numbers of
@@ -79,14 +82,32 @@ State, observation, actions, reward:
     finger, so action 624 holds all. c = +1 inflates, −1 deflates, 0 holds. Indices
     outside [0, 625) hold every valve (documented clamp). ``spec.action_table`` [625, 12]
     holds the commands in muscle order.
-  - One step = ``control_period`` (0.25 s) of ``timestep`` (2 ms) substeps, the valves
-    following the action for ``action_time`` (default: the whole step).
+  - One step (one decision) = ``control_period`` of ``timestep`` (2 ms) substeps, the
+    valves following the action for its first ``action_time`` and holding (command 0,
+    "holding the current pressure", one of the thesis's three valve actions) for the rest.
+    Default 0.25 s / 0.25 s: a decision every 0.25 s, the valves acting throughout (125
+    substeps). The thesis's loop (``BottleCap(**THESIS_TIMING)``): a decision every 0.8 s
+    (1.25 Hz), the valves acting 0.25 s of it (125 substeps) and holding for 0.55 s (275
+    substeps). Hold is our reading of the remaining 0.55 s: the text states what an action
+    does for 0.25 s and no other valve command, and a closed valve is the one state of the
+    three that commands nothing; the fingers and the cap keep moving under the held
+    pressures.
   - Reward r_t = reward_scale·(φ_{t+1} − φ_t): the cap's rotation in the unscrewing
-    direction during the step in rad (reward_scale = 1; negative if the cap turns back).
+    direction during the step (negative if the cap turns back). reward_scale = 1 (the
+    default): radians. ``reward_scale = IMAGE_UNITS_PER_RADIAN`` = 18 / (2π/3) = 27/π ≈
+    8.594 per rad: the thesis's image units, read off its success criterion (18 units of
+    marker travel ↔ 120° of rotation, so one unit ≈ 6.67°). This is a reading, not a
+    stated calibration: the text gives that one pair of values, and the conversion assumes
+    the marker's travel proportional to the rotation. The scale matters to learning through
+    the exploration temperature: the exploration softmax's logits are η_explore·Ψ and Ψ
+    grows with the rewards, so at the thesis's η = η_explore = 0.01 rewards in radians
+    (8.6× smaller) explore nearly uniformly.
     Once φ − φ_0 ≥ ``params.success_angle`` (120° = 2π/3 rad) the episode stops: ``done``
     turns on and later steps return the state unchanged and r = 0. The spec's test metric
-    is the sum of the rewards (the total rotation); success_threshold = 2π/3 − 1e-6.
-    Horizon J = 50 (§5.3.1: 10 × 50 samples per iteration).
+    is the sum of the rewards (the total rotation in reward units); success_threshold =
+    reward_scale·(2π/3 − 1e-6), i.e. 120° in the constructor's units (≈ 18 in image units).
+    Horizon J = 50 (§5.3.1: 10 × 50 samples per iteration), i.e. 12.5 s of simulated time
+    per rollout by default and 40 s at the thesis's timing.
   - Start: abduction 0, MCP 0.5 rad, PIP 0.7 rad on both fingers, θ̇ = 0, P = 200 kPa,
     φ = 0 (deterministic; `key` unused).
 
@@ -96,9 +117,13 @@ dimension's bounds span π/2 after scaling: abduction [−0.349, 0.349], MCP/PIP
 
 Input checks: `check_params` (host side, by `reset` when params are concrete) raises
 ValueError on bad muscle constants, start pressures outside [P_min, P_max], angles
-outside the joint ranges, negative damping/frictionloss, non-positive armature or
-touch_scale, non-positive success_angle. The constructor raises ValueError on bad times or
-a non-bool ``touch``. In `step` (traced) pressures are clipped into [P_min, P_max] and
+outside the joint ranges, negative damping/frictionloss, non-positive armature,
+touch_scale, reward_scale or success_angle. The constructor raises ValueError (before any
+compilation) on a non-bool ``touch``, on times that are not finite, positive whole
+numbers of timesteps (``control_period`` > 0, 0 < ``action_time`` ≤ ``control_period``;
+a period that is not a whole number of physics steps is refused rather than rounded,
+since the rounding would change the decision rate silently) and on a ``reward_scale``
+that is not a finite number > 0. In `step` (traced) pressures are clipped into [P_min, P_max] and
 invalid actions hold every valve.
 
 Dtypes: float32 by default, float64 under ``jax_enable_x64``. Call under `jax.jit`.
@@ -150,6 +175,15 @@ HOLD_ACTION = NUM_ACTIONS - 1
 SUCCESS_ANGLE = 2.0 * math.pi / 3.0  # rad, 120°
 HORIZON = 50
 CONTROL_PERIOD = 0.25
+# §5.3.1: "The control loop runs at 1.25Hz while each action operates for 0.25 seconds".
+THESIS_CONTROL_PERIOD = 0.8
+THESIS_ACTION_TIME = 0.25
+THESIS_TIMING = dict(control_period=THESIS_CONTROL_PERIOD, action_time=THESIS_ACTION_TIME)
+# §5.3.1: "R_test ≥ 18, when the cap has rotated more than 120°": image units per radian
+# (our reading, module docstring).
+THESIS_SUCCESS_REWARD = 18.0
+IMAGE_UNITS_PER_RADIAN = THESIS_SUCCESS_REWARD / SUCCESS_ANGLE
+SUCCESS_TOLERANCE = 1e-6  # rad: a rotation of exactly 120° counts as a success
 VELOCITY_BOUND = 5.0
 TOUCH_SCALE = 1.0  # N
 KPA = 1e3
@@ -167,7 +201,9 @@ class BottleCapParams(NamedTuple):
     damping: [6] finger joint damping (N·m·s/rad). armature: [6] (kg·m²).
     cap_damping: [] cap hinge damping (N·m·s/rad). cap_frictionloss: [] dry friction (N·m).
     touch_scale: [] T = tanh(f / touch_scale), f in N.
-    reward_scale: [] r = reward_scale·Δφ.
+    reward_scale: [] r = reward_scale·Δφ (default the constructor's ``reward_scale``; the
+      spec's success threshold is in the constructor's units, so a value other than it
+      rescales the rewards but not the threshold).
     success_angle: [] total rotation (rad) at which the episode stops.
   """
 
@@ -397,6 +433,15 @@ def option(joint: str, c_raise: int, c_lower: int) -> int:
 # --- the env -------------------------------------------------------------------------------
 
 
+def _check_reward_scale(value) -> float:
+  """`value` as a float, finite and > 0; ValueError otherwise."""
+  ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+  if not ok or not math.isfinite(value) or value <= 0:
+    raise ValueError(f"reward_scale must be a finite number > 0 (1 = radians, IMAGE_UNITS_PER_RADIAN = "
+                     f"{IMAGE_UNITS_PER_RADIAN:.4f} = the thesis's image units), got {value!r}")
+  return float(value)
+
+
 def _joint_bounds() -> tuple[np.ndarray, np.ndarray]:
   lo, hi = KINEMATICS["joint_range"]
   low = np.array([ABDUCTION_RANGE[0], lo, lo] * NUM_FINGERS)
@@ -411,13 +456,19 @@ class BottleCap(PAMHandEnv):
   Args:
     touch: observe the 8 touch values (32-D, default) or not (24-D).
     timestep: physics substep (s), default 0.002.
-    control_period: simulated time of one step (s), default 0.25.
-    action_time: how long the valves follow the action within a step (s); default the
-      whole step.
+    control_period: simulated time of one step, i.e. between two decisions (s), > 0 and a
+      whole number of timesteps; default 0.25 (the thesis: 0.8, `THESIS_TIMING`).
+    action_time: how long the valves follow the action within a step (s), in
+      (0, control_period] and a whole number of timesteps; they hold for the rest.
+      Default: the whole step (the thesis: 0.25).
+    reward_scale: r = reward_scale·Δφ (Δφ in rad), finite and > 0; default 1 (radians);
+      `IMAGE_UNITS_PER_RADIAN` for the thesis's image units. Sets ``default_params()``'s
+      reward_scale and the spec's success threshold (120° in these units).
 
   Raises:
-    ValueError: a non-bool `touch`, or times that are not positive whole numbers of
-      timesteps, or ``action_time > control_period``.
+    ValueError: a non-bool `touch`, times that are not positive whole numbers of
+      timesteps, ``action_time > control_period``, or a reward_scale that is not a finite
+      number > 0.
   """
 
   _build_mj_model = staticmethod(_mj_model)  # for `mj_model`; no annotation: not a field
@@ -425,6 +476,7 @@ class BottleCap(PAMHandEnv):
   timestep: float = KINEMATICS["timestep"]
   control_period: float = CONTROL_PERIOD
   action_time: float | None = None
+  reward_scale: float = 1.0
   spec: EnvSpec = dataclasses.field(init=False, compare=False, repr=False)
 
   def __post_init__(self):
@@ -433,6 +485,7 @@ class BottleCap(PAMHandEnv):
     object.__setattr__(self, "touch", bool(self.touch))
     for name, value in step_times(self.timestep, self.control_period, self.action_time).items():
       object.__setattr__(self, name, value)  # frozen: the validated floats replace the inputs
+    object.__setattr__(self, "reward_scale", _check_reward_scale(self.reward_scale))
     jlo, jhi = _joint_bounds()
     lo, hi = [], []
     for f in range(NUM_FINGERS):
@@ -444,7 +497,7 @@ class BottleCap(PAMHandEnv):
         hi += [1.0] * 4
     name = "bottle_cap" if self.touch else "bottle_cap-notouch"
     spec = half_pi_spec(np.array(lo), np.array(hi), name=name, action_table=action_table(), horizon=HORIZON,
-                        success_threshold=SUCCESS_ANGLE - 1e-6, test_metric="sum")
+                        success_threshold=self.reward_scale * (SUCCESS_ANGLE - SUCCESS_TOLERANCE), test_metric="sum")
     object.__setattr__(self, "spec", spec)
 
   # Params ---------------------------------------------------------------------------------
@@ -466,7 +519,7 @@ class BottleCap(PAMHandEnv):
       cap_damping=arr(CAP["damping"]),
       cap_frictionloss=arr(CAP["frictionloss"]),
       touch_scale=arr(TOUCH_SCALE),
-      reward_scale=arr(1.0),
+      reward_scale=arr(self.reward_scale),
       success_angle=arr(SUCCESS_ANGLE),
     )
 
@@ -483,8 +536,8 @@ class BottleCap(PAMHandEnv):
       v = np.asarray(getattr(params, name), np.float64)
       if v.shape != (NUM_JOINTS,) or not np.all(np.isfinite(v) & (v >= lo) & (v <= hi)):
         raise ValueError(f"{name} must be [6] within the joint ranges {lo} .. {hi} rad, got {v}")
-    check_signs(params, positive=("armature", "touch_scale", "success_angle"),
-                nonnegative=("damping", "cap_damping", "cap_frictionloss", "reward_scale"))
+    check_signs(params, positive=("armature", "touch_scale", "success_angle", "reward_scale"),
+                nonnegative=("damping", "cap_damping", "cap_frictionloss"))
     return params
 
   # Physics --------------------------------------------------------------------------------
@@ -560,7 +613,8 @@ class BottleCap(PAMHandEnv):
 
   def step(self, params: BottleCapParams, state: BottleCapState, action: ArrayLike
            ) -> tuple[BottleCapState, jax.Array]:
-    """One action of `control_period`; r_t = reward_scale·Δφ (rad), 0 once done.
+    """One decision: `action_time` of the action's valve commands, then hold to `control_period`;
+    r_t = reward_scale·Δφ (Δφ in rad), 0 once done.
 
     Args:
       action: int scalar in [0, 625) (module docstring); others hold every valve.

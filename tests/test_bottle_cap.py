@@ -19,6 +19,7 @@ test with fixed shapes and dtypes.
 import functools
 import itertools
 import math
+import os
 
 import jax
 import jax.numpy as jnp
@@ -240,6 +241,128 @@ def test_success_stops_the_episode():
   assert not states.done[2].any()
 
 
+# --- the decision period, the action time and the reward scale ----------------------------
+
+GOLDEN = os.path.join(os.path.dirname(__file__), "data", "bottle_cap_default_rollout.npz")
+
+
+def test_defaults_match_the_recorded_rollout():
+  """`BottleCap()` behaves as before the timing and scale became arguments: the rollout of
+  `_default_run` against the one recorded with the code of commit e782bfb
+  (tests/data/make_bottle_cap_default_rollout.py), at the tests' XLA level -O1. The same
+  program on the same build: equal to the bit."""
+  _, (states, rewards, obs) = _default_run()
+  golden = np.load(GOLDEN)
+  np.testing.assert_array_equal(rewards, golden["rewards"])
+  np.testing.assert_array_equal(obs, golden["obs"])
+  for name, value in states._asdict().items():
+    np.testing.assert_array_equal(value, golden[f"state_{name}"], err_msg=name)
+  # The static pieces: the same env, spec threshold and params as before.
+  assert ENV == BottleCap(control_period=0.25, action_time=0.25, reward_scale=1.0)
+  assert (ENV.substeps, ENV.valve_substeps) == (125, 125)
+  assert ENV.spec.success_threshold == 2 * math.pi / 3 - 1e-6
+  assert float(ENV.default_params().reward_scale) == 1.0
+
+
+def _counted_step(env, action, monkeypatch):
+  """One jitted `env.step` from reset, counting the physics substeps it runs: every
+  `mjx_step` and the valve command and pressure of every `valve_step`, recorded by host
+  callbacks (traced once inside the substep scan, called once per substep)."""
+  calls, commands, pressures = [], [], []
+  mjx_step, valve_step = bc.mjx_step, bc.valve_step
+
+  def counting_mjx_step(model, data, force):
+    jax.debug.callback(lambda: calls.append(1))
+    return mjx_step(model, data, force)
+
+  def recording_valve_step(muscles, pressure, command, timestep):
+    jax.debug.callback(lambda c, p: (commands.append(np.asarray(c)), pressures.append(np.asarray(p))),
+                       command, pressure, ordered=True)
+    return valve_step(muscles, pressure, command, timestep)
+
+  monkeypatch.setattr(bc, "mjx_step", counting_mjx_step)
+  monkeypatch.setattr(bc, "valve_step", recording_valve_step)
+  params = env.default_params()
+  state, reward = jax.jit(env.step)(params, env.reset(params, jax.random.key(0)), jnp.int32(action))
+  jax.effects_barrier()
+  return jax.tree.map(np.asarray, state), np.asarray(reward), len(calls), np.stack(commands), np.stack(pressures)
+
+
+# Inflate the MCP raiser and deflate its lowerer on both fingers: pressures move every substep
+# while the valves act (300 kPa is not reached within 0.25 s from 200 kPa).
+MOVE = bc.encode_action(o("mcp", 1, -1), o("mcp", 1, -1))
+
+
+def test_decision_period_sets_the_physics_steps_and_the_hold_keeps_valves_neutral(monkeypatch):
+  thesis = BottleCap(**bc.THESIS_TIMING)
+  assert (thesis.control_period, thesis.action_time) == (0.8, 0.25)
+  default_state, _, default_calls, default_cmd, _ = _counted_step(ENV, MOVE, monkeypatch)
+  state, _, calls, cmd, pressure = _counted_step(thesis, MOVE, monkeypatch)
+  # Counted: 0.25 s / 2 ms = 125 substeps by default, 0.8 s / 2 ms = 400 at the thesis's 1.25 Hz.
+  assert default_calls == len(default_cmd) == 125
+  assert calls == len(cmd) == 400 == thesis.substeps
+  table = bc.action_table()[MOVE]
+  assert np.count_nonzero(table) == 4
+  np.testing.assert_array_equal(default_cmd, np.broadcast_to(table, (125, 12)))
+  # The valves act for the first 0.25 s (125 substeps), then hold: every command 0 ...
+  np.testing.assert_array_equal(cmd[:125], np.broadcast_to(table, (125, 12)))
+  np.testing.assert_array_equal(cmd[125:], 0)
+  # ... so the pressures change while they act and stay where the action left them.
+  assert np.all(np.abs(np.diff(pressure[:126, table != 0], axis=0)) > 0)
+  np.testing.assert_array_equal(pressure[126:], np.broadcast_to(pressure[125], (274, 12)))
+  np.testing.assert_array_equal(state.pressure, pressure[125])
+  # Same valve flow as the default step's 125 substeps (two programs: to float32 rounding).
+  np.testing.assert_allclose(state.pressure, default_state.pressure, rtol=1e-6)
+  # The joints keep moving in the hold phase under the held pressures.
+  assert not np.allclose(state.theta, default_state.theta, atol=1e-4)
+
+
+def test_reward_scale_multiplies_the_reward_exactly():
+  params, (states, rewards, _) = _default_run()
+  scale = bc.IMAGE_UNITS_PER_RADIAN
+  scaled = params._replace(reward_scale=jnp.float32(scale))
+  s2, r2, _ = jax.tree.map(np.asarray, _rollouts(scaled, _batch(ENV.reset(scaled, jax.random.key(0))), _actions()))
+  # The same program with another reward_scale leaf: the physics is unchanged and
+  # r = scale·Δφ is one float32 multiplication of the same Δφ (exact by construction).
+  np.testing.assert_array_equal(s2.cap_angle, states.cap_angle)
+  np.testing.assert_array_equal(r2, np.float32(scale) * rewards)
+  assert np.abs(r2).max() > 1.0  # the rollout turns the cap: the check is not on zeros
+
+
+def test_image_units_read_from_the_success_criterion():
+  # 18 image units <-> 120 degrees: 27/pi per radian, and a 120-degree turn scores 18.
+  assert bc.IMAGE_UNITS_PER_RADIAN == pytest.approx(27 / math.pi, rel=1e-15)
+  assert bc.IMAGE_UNITS_PER_RADIAN * math.radians(120) == pytest.approx(18.0, rel=1e-15)
+  env = BottleCap(reward_scale=bc.IMAGE_UNITS_PER_RADIAN, **bc.THESIS_TIMING)
+  assert float(env.default_params().reward_scale) == np.float32(27 / math.pi)
+  # The spec's threshold is 120 degrees in the env's units (less the 1e-6 rad tolerance).
+  assert env.spec.success_threshold == pytest.approx(18.0 - 27 / math.pi * 1e-6, rel=1e-15)
+  assert env != ENV and env.spec.obs_size == ENV.spec.obs_size
+
+
+@pytest.mark.parametrize("kwargs, match", [
+  (dict(control_period=0.0), "control_period must be finite and > 0"),
+  (dict(control_period=-0.8), "control_period must be finite and > 0"),
+  (dict(control_period=float("nan")), "control_period must be finite and > 0"),
+  (dict(control_period=float("inf")), "control_period must be finite and > 0"),
+  (dict(control_period="0.8"), "control_period must be a float"),
+  (dict(control_period=0.8001), "control_period = 0.8001 s must be a whole number of timesteps"),
+  (dict(control_period=0.8, action_time=0.0), "action_time must be finite and > 0"),
+  (dict(control_period=0.8, action_time=-0.25), "action_time must be finite and > 0"),
+  (dict(control_period=0.8, action_time=0.9), r"action_time \(0.9 s\) must be <= control_period \(0.8 s\)"),
+  (dict(control_period=0.8, action_time=0.2501), "action_time = 0.2501 s must be a whole number"),
+  (dict(reward_scale=0.0), "reward_scale must be a finite number > 0"),
+  (dict(reward_scale=-8.6), "reward_scale must be a finite number > 0"),
+  (dict(reward_scale=float("nan")), "reward_scale must be a finite number > 0"),
+  (dict(reward_scale=float("inf")), "reward_scale must be a finite number > 0"),
+  (dict(reward_scale=True), "reward_scale must be a finite number > 0"),
+  (dict(reward_scale="8.6"), "reward_scale must be a finite number > 0"),
+])
+def test_bad_timing_and_reward_scale_refused(kwargs, match):
+  with pytest.raises(ValueError, match=match):
+    BottleCap(**kwargs)
+
+
 # --- errors and registry -------------------------------------------------------------------
 
 
@@ -261,6 +384,8 @@ def test_invalid_construction_raises(kwargs, match):
   ("touch_scale", np.float32(0.0), "touch_scale"),
   ("cap_frictionloss", np.float32(-1.0), "cap_frictionloss"),
   ("success_angle", np.float32(0.0), "success_angle"),
+  ("reward_scale", np.float32(0.0), "reward_scale"),
+  ("reward_scale", np.float32(np.nan), "reward_scale"),
 ])
 def test_bad_params_raise(field, value, match):
   params = ENV.default_params()._replace(**{field: jnp.asarray(value)})
