@@ -216,3 +216,24 @@ def test_public_names():
            "binomial_interval", "success_summary"}
   assert names <= set(dpp_jax.__all__)
   assert dpp_jax.success_summary is su.success_summary
+
+
+def test_success_band_script_reads_the_stored_rows(tmp_path, capsys):
+  """scripts/success_band.py (docs/thesis_figures.md's tables) runs on the stored files and
+  its numbers are the library's: the 2-DOF 80-run file recomputed here."""
+  import importlib.util
+  import json
+  import pathlib
+
+  root = pathlib.Path(__file__).resolve().parent.parent
+  spec = importlib.util.spec_from_file_location("success_band", root / "scripts" / "success_band.py")
+  band = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(band)
+  band.RESULTS = str(root / "docs" / "results")
+  assert band.main(["--json", str(tmp_path / "band.json")]) == 0
+  out = json.loads((tmp_path / "band.json").read_text())
+  success = np.load(root / "docs/results/reading_cpu18/npz/kdpp_2_absolute_sigma2_zero_s120.npz")["success"]
+  row = out["reacher"][0]
+  assert row["runs"] == 80 and row["ever_count"] == int(success.any(axis=1).sum())
+  assert row["group_band"] == list(su.group_success_distribution(success.any(axis=1), 10).band)
+  assert "| KDPP 2 DOF |" in capsys.readouterr().out
