@@ -42,6 +42,15 @@ from dpp_jax.checkpoint import Checkpointer, train_with_checkpoints
 from dpp_jax.host import GymnasiumHostEnv, HostEnv, HostLoopError, HostTrainer, make_host_trainer
 from dpp_jax.recipe import Setup, from_recipe, recipe_of
 from dpp_jax.sharding import batch_mesh, gather_to_host, run_sharded_sweep, shard_runs
+from dpp_jax.success import (
+  GroupDistribution,
+  binomial_interval,
+  cumulative_success,
+  first_success,
+  group_success_distribution,
+  success_ever,
+  success_summary,
+)
 from dpp_jax.sweep import Sweep, make_sweep, run_sweep, select_run
 from dpp_jax.train import TrainConfig, Trainer, TrainState, make_train, make_trainer, rollout
 
@@ -54,23 +63,28 @@ __all__ = [
   "ald_scores",
   "batch_mesh",
   "bellman_error",
+  "binomial_interval",
   "boltzmann_softmax",
   "Buffer",
   "buffer_add",
   "buffer_init",
   "Checkpointer",
   "configure_cpu",
+  "cumulative_success",
   "dictionary_features",
   "dictionary_init",
   "dictionary_insert",
   "dpp_target",
   "Env",
   "EnvSpec",
+  "first_success",
   "gather_to_host",
   "gaussian_kernel",
   "gaussian_kernel_matrix",
   "from_recipe",
   "greedy_action",
+  "group_success_distribution",
+  "GroupDistribution",
   "GymnasiumHostEnv",
   "HostEnv",
   "HostLoopError",
@@ -102,6 +116,8 @@ __all__ = [
   "Setup",
   "shard_runs",
   "softmax_policy",
+  "success_ever",
+  "success_summary",
   "Sweep",
   "tabular",
   "train_with_checkpoints",

@@ -10,6 +10,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from dpp_jax.success import first_success, success_ever
+
 # Columns written first, in this order; any further metric follows alphabetically.
 LEADING_COLUMNS = (
   "test_reward",
@@ -65,8 +67,8 @@ def summarise_runs(metrics: Mapping[str, np.ndarray]) -> dict:
   """
   success = np.asarray(metrics["success"], bool)
   reward = np.asarray(metrics["test_reward"], np.float64)
-  ever = success.any(axis=1)
-  first = np.argmax(success, axis=1)[ever]
+  ever = success_ever(success)
+  first = first_success(success)[ever]
   out = dict(
     runs=int(success.shape[0]),
     success_ever=float(ever.mean()),
