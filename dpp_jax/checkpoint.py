@@ -79,6 +79,7 @@ _ADDED_LEARNER_FIELDS = {  # learner_config.type -> {field: value before it exis
 # in chunks of another size, successor_rows reuses a next row's kernel rows).
 _EXECUTION_FIELDS = frozenset({"learner_config.buckets", "learner_config.column_block", "learner_config.gram_window",
                                "learner_config.chunk_batches", "learner_config.successor_rows"})
+_EXECUTION_PREFIX = "learner_config.execution."  # KernelConfig.execution, a learners.base.ExecutionOptions
 _VALID_PATH = "state.buffer.valid"  # Buffer.valid, the quarantine mask (dpp_jax.buffer)
 _ADDED_METRICS = {  # metric -> its value in the iterations saved before it existed
   "quarantined": 0,  # dpp_jax.buffer's quarantine: no sample was left out then
@@ -270,7 +271,7 @@ def meta_differences(saved: Mapping, current: Mapping, *, step: int | None = Non
   keys = sorted(set(a) | set(b), key=lambda k: (k != "algo", k))
   out = []
   for key in keys:
-    if key in _EXECUTION_FIELDS:
+    if key in _EXECUTION_FIELDS or key.startswith(_EXECUTION_PREFIX):
       continue
     if key == _ITERATIONS_FIELD and key in a and key in b:
       if step is not None and b[key] < step:

@@ -68,17 +68,8 @@ def _masked_system(matrix, rhs, mask, reg, penalty):
   return a, rhs * used, used
 
 
-def pivot_ratio(pivots, used):
-  """min / max of the used features' pivots (|·|), 1 when none is used: a lower bound on
-  1/cond of the factored matrix (for a Cholesky factor pass diag(L)², for LU |diag(U)|)."""
-  p = jnp.abs(pivots)
-  largest = jnp.max(jnp.where(used > 0, p, 0.0))
-  smallest = jnp.min(jnp.where(used > 0, p, jnp.inf))
-  return jnp.where(largest > 0, smallest / jnp.maximum(largest, jnp.finfo(p.dtype).tiny), 1.0)
-
-
 def masked_solve(matrix, rhs, mask=None, reg=0.0, *, penalty=None, symmetric: bool = True,
-                 jitter_levels=JITTER_LEVELS, min_pivot_ratio: float = 0.0) -> Solution:
+                 jitter_levels=JITTER_LEVELS) -> Solution:
   """x = (A + reg·P)⁻¹ b restricted to the `mask`ed features, x = 0 on the others.
 
   The one masked solve of the library: the ridge regressions (eq. 3.23, Alg. 4 lines
@@ -99,32 +90,20 @@ def masked_solve(matrix, rhs, mask=None, reg=0.0, *, penalty=None, symmetric: bo
     penalty: optional [M, M] P (default I; K_DD for the subset-of-regressors ridge).
     symmetric: Cholesky (A + λP symmetric positive definite) or LU with pivoting.
     jitter_levels: static tuple of relative jitter levels, the first tried first.
-    min_pivot_ratio: static; > 0 also retries a finite solve whose factor's `pivot_ratio`
-      is below it (a numerically singular system that the factorisation happened to get
-      through: float32 Cholesky does on the GPU where the CPU's fails, docs/results.md).
-      0 (default): finiteness alone decides, the solve is the plain `spd_solve` /
-      `jnp.linalg.solve`.
 
   Returns:
     `Solution(x [M], jitter [])`.
   """
   a, b, used = _masked_system(matrix, rhs, mask, reg, penalty)
-  return _jittered(functools.partial(_factor_solve, symmetric, min_pivot_ratio), a, b, used, jitter_levels)
+  return _jittered(functools.partial(_factor_solve, symmetric), a, b, used, jitter_levels)
 
 
-def _factor_solve(symmetric, min_pivot_ratio, a, b, used, shift):
-  """(x, accepted) of (a + shift·diag(used)) x = b: `masked_solve`'s one attempt."""
+def _factor_solve(symmetric, a, b, used, shift):
+  """(x, accepted) of (a + shift·diag(used)) x = b: `masked_solve`'s one attempt, accepted
+  when finite (Cholesky for a symmetric system, LU with pivoting otherwise)."""
   aj = a + shift * jnp.diag(used)
-  if min_pivot_ratio <= 0:
-    x = spd_solve(aj, b) if symmetric else jnp.linalg.solve(aj, b)
-    return x, jnp.all(jnp.isfinite(x))
-  if symmetric:
-    factor = jnp.linalg.cholesky(aj)
-    x, pivots = jsl.cho_solve((factor, True), b), jnp.diagonal(factor) ** 2
-  else:
-    lu, piv = jsl.lu_factor(aj)
-    x, pivots = jsl.lu_solve((lu, piv), b), jnp.diagonal(lu)
-  return x, jnp.all(jnp.isfinite(x)) & (pivot_ratio(pivots, used) >= min_pivot_ratio)
+  x = spd_solve(aj, b) if symmetric else jnp.linalg.solve(aj, b)
+  return x, jnp.all(jnp.isfinite(x))
 
 
 def _jittered(factor_solve, a, b, used, jitter_levels) -> Solution:
@@ -160,9 +139,10 @@ PREFIX_LEVELS = 3  # prefix solves factor C/4, C/2 or C slots
 
 def prefix_sizes(capacity: int, block: int, levels: int = PREFIX_LEVELS) -> tuple[int, ...]:
   """The static leading sizes a prefix solve chooses among: C/2^k for k < `levels`, none
-  below `block` (``block >= C``: C alone). Each size is one more solve to compile (~0.3 s
-  each on this project's CPU), so they are few and far apart: a 320-entry dictionary at
-  C = 1024 factors 512 slots, 1/8 of the full factorisation's cost."""
+  below `block` (``block >= C``: C alone). Each size is one more solve to compile, so they
+  are few and far apart, and halving keeps the factorisation within 8× of the used
+  block's: a 320-entry dictionary at C = 1024 factors 512 slots, 1/8 of the full
+  factorisation's cost."""
   if block <= 0 or block >= capacity:
     return (capacity,)
   return tuple(sorted({capacity >> k for k in range(levels) if capacity >> k >= block}))
@@ -175,13 +155,13 @@ def prefix_index(sizes: tuple[int, ...], size):
 
 
 @functools.lru_cache(maxsize=None)
-def _prefix_factor_solve(sizes, symmetric, min_pivot_ratio):
+def _prefix_factor_solve(sizes, symmetric):
   """One attempt of the prefix solve: a `switch` over `sizes` of `_factor_solve` on the
   leading block, batched by the rule below (one per static configuration)."""
 
   def leading(m, a, b, used, shift):
     """`_factor_solve` of the leading m × m block over any leading batch dims, x zero-padded."""
-    one = functools.partial(_factor_solve, symmetric, min_pivot_ratio)
+    one = functools.partial(_factor_solve, symmetric)
     sub = lambda a, b, used, shift: one(a[:m, :m], b[:m], used[:m], shift)  # noqa: E731
     for _ in range(b.ndim - 1):
       sub = jax.vmap(sub)
@@ -205,7 +185,7 @@ def _prefix_factor_solve(sizes, symmetric, min_pivot_ratio):
 
 
 def prefix_masked_solve(matrix, rhs, size, reg=0.0, *, block: int, penalty=None, symmetric: bool = True,
-                        jitter_levels=JITTER_LEVELS, min_pivot_ratio: float = 0.0) -> Solution:
+                        jitter_levels=JITTER_LEVELS) -> Solution:
   """`masked_solve` with the mask ``arange(C) < size`` (a prefix), at the cost of the
   smallest leading block of `prefix_sizes(C, block)` that holds it.
 
@@ -218,10 +198,9 @@ def prefix_masked_solve(matrix, rhs, size, reg=0.0, *, block: int, penalty=None,
   mask = jnp.arange(c, dtype=jnp.int32) < jnp.asarray(size).astype(jnp.int32)
   sizes = prefix_sizes(c, block)
   if len(sizes) == 1:
-    return masked_solve(matrix, rhs, mask, reg, penalty=penalty, symmetric=symmetric, jitter_levels=jitter_levels,
-                        min_pivot_ratio=min_pivot_ratio)
+    return masked_solve(matrix, rhs, mask, reg, penalty=penalty, symmetric=symmetric, jitter_levels=jitter_levels)
   a, b, used = _masked_system(matrix, rhs, mask, reg, penalty)
-  factor_solve = _prefix_factor_solve(sizes, symmetric, float(min_pivot_ratio))
+  factor_solve = _prefix_factor_solve(sizes, symmetric)
   index = prefix_index(sizes, size)
   return _jittered(lambda a, b, used, shift: factor_solve(index, a, b, used, shift), a, b, used, jitter_levels)
 

@@ -104,9 +104,10 @@ def make_sampled_trainer(env: Env, learner: Learner, config: SampledConfig, stat
     raise TypeError(f"config must be a SampledConfig, got {type(config).__name__}")
   if learner.name == "lspe" and getattr(learner.config, "solver", None) == "dual" and not config.reuse:
     raise ValueError("dual LSPE needs reuse=True: its θ_k lives on the earlier samples")
-  if not config.reuse and getattr(learner.config, "gram", None) == "incremental":
+  if not config.reuse and getattr(getattr(learner.config, "execution", None), "gram", None) == "incremental":
     # The incremental Gram adds each new batch to the old sums: it assumes the buffer grows.
-    raise ValueError("reuse=False replaces the buffer every iteration: build the kernel learner with gram='full'")
+    raise ValueError("reuse=False replaces the buffer every iteration: build the kernel learner with "
+                     "execution=KernelExecution(gram='full')")
   params = env.default_params() if env_params is None else env_params
 
   def collect(loop, learner_state, hparams, key, iteration):

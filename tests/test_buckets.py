@@ -1,4 +1,4 @@
-"""Capacity buckets (KernelConfig.buckets, train.bucketed_run): a run whose iterations
+"""Capacity buckets (KernelExecution.buckets, train.bucketed_run): a run whose iterations
 move up a ladder of capacities as its dictionary grows equals the run at full capacity,
 alone and under vmap, and the smaller buckets really run on the smaller state."""
 
@@ -9,7 +9,7 @@ import pytest
 
 from dpp_jax.hparams import HParams
 from dpp_jax.learners import kdpp, klspe, klspi
-from dpp_jax.learners.kernel import KernelConfig, capacity_ladder, resize_state
+from dpp_jax.learners.kernel_exec import KernelExecution, capacity_ladder, resize_state
 from dpp_jax.sweep import make_sweep
 from dpp_jax.batching import every_run
 from dpp_jax.train import TrainConfig, make_train, make_trainer
@@ -21,10 +21,10 @@ CONFIG = TrainConfig(iterations=6, rollouts=1, steps=6)  # 6 candidates per iter
 
 
 def test_capacity_ladder():
-  assert capacity_ladder(KernelConfig(capacity=4096, buckets=256)) == (256, 1024, 4096)
-  assert capacity_ladder(KernelConfig(capacity=1000, buckets=256)) == (256, 1000)
-  assert capacity_ladder(KernelConfig(capacity=256, buckets=256)) == (256,)
-  assert capacity_ladder(KernelConfig(capacity=4096, buckets=0)) == (4096,)
+  assert capacity_ladder(4096, 256) == (256, 1024, 4096)
+  assert capacity_ladder(1000, 256) == (256, 1000)
+  assert capacity_ladder(256, 256) == (256,)
+  assert capacity_ladder(4096, 0) == (4096,)
   assert kdpp(LineWorld().spec, capacity=1024).capacity is None  # the default 1024: one bucket, no plan
   assert kdpp(LineWorld().spec, capacity=4096).capacity.ladder == (1024, 4096)
 
@@ -32,12 +32,12 @@ def test_capacity_ladder():
 @pytest.mark.parametrize("buckets", [-1, 1.5, True, "256"])
 def test_bad_buckets_are_refused(buckets):
   with pytest.raises(ValueError, match="buckets must be an integer >= 0"):
-    KernelConfig(buckets=buckets)
+    KernelExecution(buckets=buckets)
 
 
 def test_resize_is_exact_both_ways():
   env = LineWorld()
-  learner = kdpp(env.spec, capacity=32, buckets=0)
+  learner = kdpp(env.spec, capacity=32, execution=KernelExecution(buckets=0))
   train = jax.jit(make_train(env, learner, TrainConfig(iterations=2, rollouts=2, steps=8)))
   state = train(jax.random.PRNGKey(0), HP.as_arrays())[0].learner_state
   size = int(state.dictionary.size)
@@ -59,8 +59,8 @@ def test_every_run_is_one_unbatched_value():
   np.testing.assert_allclose(jax.vmap(loop)(x[0]), x[0] ** 4)
 
 
-def _run(env, algo, buckets, seeds, **overrides):
-  learner = FACTORIES[algo](env.spec, capacity=32, buckets=buckets, **overrides)
+def _run(env, algo, buckets, seeds, gram="incremental", **overrides):
+  learner = FACTORIES[algo](env.spec, capacity=32, execution=KernelExecution(buckets=buckets, gram=gram), **overrides)
   sweep = make_sweep(HP, seeds, {"tol": [0.02, 0.3]})  # two TOLs: unequal dictionary sizes in one batch
   final, metrics = jax.jit(jax.vmap(make_train(env, learner, CONFIG)))(sweep.keys, sweep.hparams)
   return final.learner_state, metrics
@@ -92,7 +92,7 @@ def test_chunks_and_a_resumed_large_state(x64):
   """`run` in chunks (as the checkpoints call it) equals one `train`, and a state whose
   dictionary no longer fits the small buckets skips them."""
   env = LineWorld()
-  learner = kdpp(env.spec, capacity=32, buckets=2)
+  learner = kdpp(env.spec, capacity=32, execution=KernelExecution(buckets=2))
   trainer = make_trainer(env, learner, CONFIG)
   hp = HP.as_arrays()
   whole, m_whole = jax.jit(trainer.train)(jax.random.PRNGKey(3), hp)
@@ -123,8 +123,8 @@ def test_small_buckets_never_read_the_unused_slots():
   sweep = make_sweep(HP, [0, 1])
   flags = {}
   for buckets in (0, 16):
-    trainer = make_trainer(env, kdpp(env.spec, capacity=64, buckets=buckets), TrainConfig(iterations=2, rollouts=1,
-                                                                                            steps=4))
+    learner = kdpp(env.spec, capacity=64, execution=KernelExecution(buckets=buckets))
+    trainer = make_trainer(env, learner, TrainConfig(iterations=2, rollouts=1, steps=4))
     state = jax.vmap(trainer.init)(sweep.keys, sweep.hparams)
     ls = state.learner_state
     state = state._replace(learner_state=ls._replace(gram=ls.gram.at[:, 63, 63].set(jnp.nan)))
@@ -140,8 +140,8 @@ def test_checkpoints_do_not_compare_buckets():
   env = LineWorld()
   config = TrainConfig(iterations=2, rollouts=1, steps=4)
 
-  def meta(**kw):
-    return ck.run_meta(env, kdpp(env.spec, **kw), config, HP, seeds=[0])
+  def meta(buckets=1024, **kw):
+    return ck.run_meta(env, kdpp(env.spec, execution=KernelExecution(buckets=buckets), **kw), config, HP, seeds=[0])
 
   assert ck.meta_differences(meta(capacity=64, buckets=0), meta(capacity=64, buckets=8)) == []
   assert ck.meta_differences(meta(capacity=64), meta(capacity=32)) == ["learner_config.capacity: saved 64, now 32"]

@@ -21,7 +21,7 @@ import pytest
 
 from dpp_jax import checkpoint as ck
 from dpp_jax.hparams import HParams
-from dpp_jax.learners import kdpp
+from dpp_jax.learners import KernelExecution, kdpp
 from dpp_jax.progress import LinePrinter, ProgressBar
 from dpp_jax.sweep import make_sweep
 from dpp_jax.train import TrainConfig, make_trainer
@@ -135,7 +135,7 @@ V0 = os.path.join(TESTS, "data", "checkpoint_v0")
 V0_CFG = TrainConfig(iterations=4, rollouts=2, steps=8)
 # chunk_batches=1: the sums over the samples in one batch per chunk, the order of the code that
 # wrote the checkpoint, so that the run from the start differs from it by float rounding only.
-V0_LEARNER = kdpp(ENV.spec, capacity=16, chunk_batches=1)
+V0_LEARNER = kdpp(ENV.spec, capacity=16, execution=KernelExecution(chunk_batches=1))
 V0_TRAINER = make_trainer(ENV, V0_LEARNER, V0_CFG)
 
 

@@ -1,5 +1,7 @@
 """KDPP's fit against a float64 NumPy reference, and the incremental Gram against the full one."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,6 +10,8 @@ import pytest
 from dpp_jax.buffer import Transitions, buffer_add, buffer_init
 from dpp_jax.hparams import HParams
 from dpp_jax.learners import kdpp
+from dpp_jax.learners import kernel_exec as ex
+from dpp_jax.learners.kernel_exec import KernelExecution
 from dpp_jax.train import TrainConfig, make_train
 from toy_env import LineWorld
 
@@ -30,7 +34,7 @@ def test_one_fit_equals_numpy_reference(x64, prior, ridge, column_block):
   with the kernel rows in one block and in blocks of 8 and 5 of the 40 slots."""
   env = LineWorld()
   spec = env.spec
-  learner = kdpp(spec, capacity=40, prior=prior, ridge=ridge, column_block=column_block)
+  learner = kdpp(spec, capacity=40, prior=prior, ridge=ridge, execution=KernelExecution(column_block=column_block))
   hp = HParams(eta=0.7, gamma=0.9, sigma=0.2, tol=0.1, state_bandwidth=0.8, action_bandwidth=1.3).as_arrays()
   rng = np.random.default_rng(0)
   buffer = buffer_init(60, 1)
@@ -83,7 +87,8 @@ def test_incremental_gram_equals_full_recomputation(x64, window, column_block):
   key = jax.random.PRNGKey(1)
   out = {}
   for gram in ("incremental", "full"):
-    learner = kdpp(env.spec, capacity=48, gram=gram, gram_window=window, column_block=column_block)
+    learner = kdpp(env.spec, capacity=48,
+                   execution=KernelExecution(gram=gram, gram_window=window, column_block=column_block))
     out[gram] = jax.jit(make_train(env, learner, cfg))(key, hp)
   (s_inc, m_inc), (s_full, m_full) = out["incremental"], out["full"]
   np.testing.assert_array_equal(m_inc["dictionary_size"], m_full["dictionary_size"])
@@ -97,21 +102,27 @@ def test_incremental_gram_equals_full_recomputation(x64, window, column_block):
                                                     (1024, 0, 1024), (40, 8, 8), (40, 7, 5), (96, 64, 48),
                                                     (1024, None, 128)])  # None: 128 on the CPU, where the tests run
 def test_column_block_is_a_divisor_of_the_capacity_or_the_capacity(capacity, setting, width):
-  from dpp_jax.learners.kernel import column_block, kernel_spec
+  from dpp_jax.learners.kernel import kernel_spec
 
-  ks = kernel_spec(LineWorld().spec, kdpp(LineWorld().spec, capacity=capacity, column_block=setting).config, "dpp",
-                   "one_shot")
-  assert column_block(ks) == width
+  config = kdpp(LineWorld().spec, capacity=capacity, execution=KernelExecution(column_block=setting)).config
+  assert kernel_spec(LineWorld().spec, config, "dpp", "one_shot").plan.block == width
 
 
 @pytest.mark.parametrize("batch,setting,chunk", [(500, 2, 1000), (500, 0, 500), (500, 1, 500), (500, 50, 25000),
                                                  (500, None, 1000), (60, None, 120), (8, 3, 24)])
 def test_sample_chunk_is_whole_batches(batch, setting, chunk):
-  from dpp_jax.learners.kernel import kernel_spec, sample_chunk
+  plan = ex.plan(KernelExecution(chunk_batches=setting), 40)
+  assert ex.sample_chunk(plan, batch) == chunk  # None: 2 on the CPU, where the tests run
 
-  ks = kernel_spec(LineWorld().spec, kdpp(LineWorld().spec, capacity=40, chunk_batches=setting).config, "dpp",
-                   "one_shot")
-  assert sample_chunk(ks, batch) == chunk  # None: 2 on the CPU, where the tests run
+
+def test_the_backend_defaults_fill_only_what_is_left_open():
+  """None takes the backend's value (128-slot blocks and 2-batch chunks on the CPU, one
+  block and one batch elsewhere); a given value is kept on every backend."""
+  assert ex.plan(KernelExecution(), 1024, backend="cpu")[1:3] == (128, 2)
+  assert ex.plan(KernelExecution(), 1024, backend="gpu")[1:3] == (1024, 1)
+  assert ex.plan(KernelExecution(), 1024, backend="tpu")[1:3] == (1024, 1)
+  assert ex.plan(KernelExecution(column_block=64, chunk_batches=3), 1024, backend="gpu")[1:3] == (64, 3)
+  assert ex.resolve(KernelExecution(), "gpu") == KernelExecution(column_block=0, chunk_batches=1)
 
 
 @pytest.mark.parametrize("learner_name", ["kdpp", "klspi"])
@@ -126,7 +137,8 @@ def test_chunks_of_several_batches_equal_one_batch_per_chunk(x64, learner_name):
   cfg = TrainConfig(iterations=6, rollouts=3, steps=20)  # batches of 60, buffer of 360
   hp = HParams(eta=1.0, eta_explore=1.0, gamma=0.9, sigma=0.1, tol=0.05).as_arrays()
   make = getattr(learners, learner_name)
-  out = {g: jax.jit(make_train(env, make(env.spec, capacity=48, gram_window=3, chunk_batches=g), cfg))(
+  out = {g: jax.jit(make_train(env, make(env.spec, capacity=48,
+                                          execution=KernelExecution(gram_window=3, chunk_batches=g)), cfg))(
     jax.random.PRNGKey(2), hp) for g in (1, 2, 4, 6)}
   (s0, m0) = out[1]
   assert int(m0["dictionary_size"][-1]) > int(m0["dictionary_size"][0])
@@ -139,24 +151,33 @@ def test_chunks_of_several_batches_equal_one_batch_per_chunk(x64, learner_name):
 
 
 def test_checkpoints_do_not_compare_the_execution_fields():
-  """column_block, gram_window and chunk_batches change how a fit is computed, not its
-  state: a run resumes under other values, and a checkpoint saved before chunk_batches
-  existed resumes."""
+  """The execution (`KernelConfig.execution`, an `ExecutionOptions`) changes how a fit is
+  computed, not its state: a run resumes under another one; the algorithm's fields are
+  compared."""
   from dpp_jax import checkpoint as ck
+  from dpp_jax.learners.base import ExecutionOptions
 
   env = LineWorld()
   config = TrainConfig(iterations=2, rollouts=1, steps=4)
   hp = HParams().as_arrays()
 
-  def meta(**kw):
-    return ck.run_meta(env, kdpp(env.spec, capacity=64, **kw), config, hp, seeds=[0])
+  def meta(execution=KernelExecution(), **kw):
+    return ck.run_meta(env, kdpp(env.spec, capacity=64, execution=execution, **kw), config, hp, seeds=[0])
 
-  assert ck.meta_differences(meta(column_block=0, gram_window=64, chunk_batches=1),
-                             meta(column_block=8, gram_window=32, chunk_batches=4)) == []
-  older = meta()
-  older["learner_config"] = {k: v for k, v in older["learner_config"].items() if k != "chunk_batches"}
-  assert ck.meta_differences(older, meta()) == []
+  assert isinstance(kdpp(env.spec).config.execution, ExecutionOptions)
+  one = KernelExecution(column_block=0, gram_window=64, chunk_batches=1, successor_rows=False, gram="full", buckets=0)
+  other = KernelExecution(column_block=8, gram_window=32, chunk_batches=4, buckets=16)
+  assert ck.meta_differences(meta(one), meta(other)) == []
   assert ck.meta_differences(meta(), meta(prior="zero")) != []
+
+
+def test_execution_options_are_refused_as_algorithm_options():
+  """An execution setting passed beside the algorithm's options is refused, naming where it
+  goes; so is an execution that is not a `KernelExecution`."""
+  with pytest.raises(TypeError, match=r"column_block: an execution option .* execution=KernelExecution\(column_block"):
+    kdpp(LineWorld().spec, capacity=16, column_block=0)
+  with pytest.raises(TypeError, match="execution must be a KernelExecution, got dict"):
+    kdpp(LineWorld().spec, execution={"column_block": 0})
 
 
 def test_blocked_fit_skips_the_empty_blocks_and_matches_one_block():
@@ -166,7 +187,8 @@ def test_blocked_fit_skips_the_empty_blocks_and_matches_one_block():
   from dpp_jax.learners import kernel as K
 
   def ks_of(env, block):
-    return K.kernel_spec(env.spec, kdpp(env.spec, capacity=64, column_block=block).config, "dpp", "one_shot")
+    return K.kernel_spec(env.spec, kdpp(env.spec, capacity=64, execution=KernelExecution(column_block=block)).config,
+                         "dpp", "one_shot")
 
   env = LineWorld()
   hp = HParams(eta=0.7, gamma=0.9, sigma=0.2, tol=0.1, state_bandwidth=0.8, action_bandwidth=1.3).as_arrays()
@@ -177,13 +199,13 @@ def test_blocked_fit_skips_the_empty_blocks_and_matches_one_block():
                       jnp.asarray(obs + rng.normal(scale=0.1, size=(30, 1)), jnp.float32))
   out = {}
   for block in (0, 8):
-    learner = kdpp(env.spec, capacity=64, column_block=block)
+    learner = kdpp(env.spec, capacity=64, execution=KernelExecution(column_block=block))
     buffer = buffer_add(buffer_init(60, 1), batch)
     state, _ = learner.fit(learner.init(jax.random.PRNGKey(0), hp), buffer, batch, hp)
     state, metrics = learner.fit(state, buffer_add(buffer, batch), batch, hp)
     out[block] = (state, metrics)
   size = int(out[8][0].dictionary.size)
-  assert 0 < size <= 40 and int(K.filled_blocks(ks_of(env, 8), size)) == -(-size // 8)  # blocks left out
+  assert 0 < size <= 40 and int(ex.filled_blocks(ks_of(env, 8).plan, size)) == -(-size // 8)  # blocks left out
   np.testing.assert_allclose(out[8][0].alpha, out[0][0].alpha, rtol=1e-4, atol=1e-4)
   np.testing.assert_allclose(out[8][0].gram, out[0][0].gram, rtol=1e-5, atol=1e-5)
   obs32, rho = jnp.asarray(obs, jnp.float32), jnp.full((1,), 0.8)
@@ -192,11 +214,8 @@ def test_blocked_fit_skips_the_empty_blocks_and_matches_one_block():
   assert np.all(rows[:, size:] == 0) and np.any(rows[:, size - 1] > 0)
 
 
-@pytest.mark.parametrize("field,value", [("column_block", -1), ("column_block", 1.5), ("chunk_batches", -1),
-                                         ("ridge_centre", "prev"), ("regularizer", "sigma"), ("prior", "max"),
-                                         ("ridge", "full"), ("gram", "none"), ("min_pivot_ratio", -0.1),
-                                         ("min_pivot_ratio", 1.0), ("min_pivot_ratio", "1e-6"),
-                                         ("successor_rows", 1), ("cross_precision", "tf32")])
+@pytest.mark.parametrize("field,value", [("regularizer", "sigma"), ("prior", "max"), ("ridge", "full"),
+                                         ("capacity", 0), ("capacity", 1.5)])
 def test_unknown_kernel_options_are_refused_naming_the_field(field, value):
   from dpp_jax.learners.kernel import KernelConfig
 
@@ -204,24 +223,12 @@ def test_unknown_kernel_options_are_refused_naming_the_field(field, value):
     KernelConfig(**{field: value})
 
 
-def test_min_pivot_ratio_reaches_the_fits_solve():
-  """An unattainable floor (0.99: the pivots of a kernel Gram spread far more) makes every
-  fit's solve go through all the jitter levels; 0 leaves the levels to finiteness."""
-  from dpp_jax.solvers import JITTER_LEVELS
-
-  env = LineWorld()
-  hp = HParams(eta=0.7, gamma=0.9, sigma=0.2, tol=0.1, state_bandwidth=0.8, action_bandwidth=1.3).as_arrays()
-  rng = np.random.default_rng(0)
-  obs = rng.uniform(-1, 1, size=(30, 1))
-  batch = Transitions(jnp.asarray(obs, jnp.float32), jnp.asarray(rng.integers(0, 3, 30), jnp.int32),
-                      jnp.asarray(rng.normal(size=30), jnp.float32), jnp.asarray(obs + 0.1, jnp.float32))
-  jitter = {}
-  for floor in (0.0, 0.99):
-    learner = kdpp(env.spec, capacity=40, min_pivot_ratio=floor)
-    buffer = buffer_add(buffer_init(60, 1), batch)
-    _, metrics = learner.fit(learner.init(jax.random.PRNGKey(0), hp), buffer, batch, hp)
-    jitter[floor] = float(metrics["solve_jitter"])
-  assert jitter[0.0] == 0.0 and jitter[0.99] == pytest.approx(JITTER_LEVELS[-1])
+@pytest.mark.parametrize("field,value", [("column_block", -1), ("column_block", 1.5), ("chunk_batches", -1),
+                                         ("gram", "none"), ("gram_window", 0), ("successor_rows", 1),
+                                         ("buckets", -1)])
+def test_unknown_execution_options_are_refused_naming_the_field(field, value):
+  with pytest.raises(ValueError, match=f"{field}( must be|=.* out of range)"):
+    KernelExecution(**{field: value})
 
 
 def _chained_transitions(rng, rollouts, steps, broken=()):
@@ -242,7 +249,7 @@ def test_next_state_rows_reuse_the_next_row_exactly_where_it_is_the_next_state(x
   from dpp_jax.learners import kernel
 
   env = LineWorld()
-  learner = kdpp(env.spec, capacity=16, successor_rows=True)
+  learner = kdpp(env.spec, capacity=16, execution=KernelExecution(successor_rows=True))
   ks = kernel.kernel_spec(env.spec, learner.config, "dpp", "one_shot")
   hp = HParams(tol=0.01).as_arrays()
   rng = np.random.default_rng(3)
@@ -254,7 +261,8 @@ def test_next_state_rows_reuse_the_next_row_exactly_where_it_is_the_next_state(x
     rows = _chained_transitions(rng, 8, 10, broken)  # 80 rows, 8 rollout ends: a gather of 10
     k_mark = jnp.arange(80.0)[:, None] * jnp.ones((1, 16))
     f_mark = -jnp.arange(80.0)[:, None] * jnp.ones((1, env.spec.num_actions))
-    k_t, f_t = jax.jit(lambda r: kernel.next_state_rows(ks, state, r, k_mark, f_mark, rho_s))(rows)
+    compute = functools.partial(kernel.rows_and_values, ks)
+    k_t, f_t = jax.jit(lambda r: ex.next_state_rows(ks.plan, compute, (state, rho_s), r, k_mark, f_mark))(rows)
     k_ref = kernel.filled_state_kernel(ks, state.dictionary, rows.next_obs, rho_s)
     f_ref = kernel.filled_values(ks, state, k_ref)
     chained = np.r_[np.all(np.asarray(rows.next_obs[:-1]) == np.asarray(rows.obs[1:]), axis=1), False]
@@ -279,8 +287,8 @@ def test_successor_rows_give_the_same_run(x64, learner_name):
   cfg = TrainConfig(iterations=5, rollouts=3, steps=20)
   hp = HParams(eta=1.0, eta_explore=1.0, gamma=0.9, sigma=0.1, tol=0.05).as_arrays()
   make = getattr(learners, learner_name)
-  out = {s: jax.jit(make_train(env, make(env.spec, capacity=48, successor_rows=s), cfg))(jax.random.PRNGKey(4), hp)
-         for s in (False, True)}
+  out = {s: jax.jit(make_train(env, make(env.spec, capacity=48, execution=KernelExecution(successor_rows=s)), cfg))(
+    jax.random.PRNGKey(4), hp) for s in (False, True)}
   (s0, m0), (s1, m1) = out[False], out[True]
   np.testing.assert_array_equal(m1["dictionary_size"], m0["dictionary_size"])
   np.testing.assert_allclose(s1.learner_state.alpha, s0.learner_state.alpha, rtol=1e-7, atol=1e-7)
@@ -288,7 +296,7 @@ def test_successor_rows_give_the_same_run(x64, learner_name):
   np.testing.assert_allclose(m1["bellman_error"], m0["bellman_error"], rtol=1e-7)
 
   # one fit, vmapped over a chained buffer and a shuffled one
-  learner = {s: make(env.spec, capacity=48, successor_rows=s) for s in (False, True)}
+  learner = {s: make(env.spec, capacity=48, execution=KernelExecution(successor_rows=s)) for s in (False, True)}
   buffer, state = s0.buffer, s0.learner_state
   order = np.random.default_rng(0).permutation(int(buffer.size))
   shuffled = buffer._replace(data=jax.tree.map(lambda x: x.at[: order.size].set(x[order]), buffer.data))
@@ -299,30 +307,22 @@ def test_successor_rows_give_the_same_run(x64, learner_name):
   np.testing.assert_allclose(fits[True][0].alpha, fits[False][0].alpha, rtol=1e-7, atol=1e-7)
 
 
-@pytest.mark.parametrize("setting,precision", [("high", "HIGH"), ("default", "DEFAULT")])
-def test_cross_precision_sets_the_cross_terms_product_and_no_other(setting, precision):
-  """KLSPI's fit lowers the cross term ΦᵀΦ'_π at `cross_precision` and every other product
-  as at "highest": against the "highest" program, some HIGHEST dots (the cross term's
-  blocks) move to the setting's precision, and nothing else changes."""
-  import collections
+@pytest.mark.parametrize("name", ["kdpp", "klspi", "klspe"])
+@pytest.mark.parametrize("column_block", [0, 8])
+def test_every_product_of_a_fit_runs_at_the_highest_precision(name, column_block):
+  """Every dot product of a kernel learner's fit (the Gram, LSTD-Q's cross term, Φᵀy, the
+  preferences) is lowered at HIGHEST: the systems the fit solves are nearly singular, and a
+  GPU's default TF32 (or bf16×3) error in one of them moves the solution far."""
   import re
 
-  from dpp_jax.learners import klspi
+  from dpp_jax import learners
 
   env = LineWorld()
   hp = HParams(tol=0.1).as_arrays()
   batch = _chained_transitions(np.random.default_rng(1), 2, 10)
   buffer = buffer_add(buffer_init(40, 1), batch)
-
-  def dot_precisions(cross_precision):
-    learner = klspi(env.spec, capacity=16, cross_precision=cross_precision, column_block=0)
-    hlo = jax.jit(learner.fit).lower(learner.init(jax.random.PRNGKey(0), hp), buffer, batch, hp).as_text()
-    dots = [line for line in hlo.splitlines() if "stablehlo.dot_general" in line]
-    return collections.Counter((m.group(1) if (m := re.search(r"precision = \[(\w+),", d)) else "DEFAULT")
-                               for d in dots)
-
-  base, other = dot_precisions("highest"), dot_precisions(setting)
-  moved = base["HIGHEST"] - other["HIGHEST"]
-  assert moved >= 1
-  assert other[precision] - base[precision] == moved
-  assert sum(other.values()) == sum(base.values())
+  learner = getattr(learners, name)(env.spec, capacity=16, execution=KernelExecution(column_block=column_block))
+  hlo = jax.jit(learner.fit).lower(learner.init(jax.random.PRNGKey(0), hp), buffer, batch, hp).as_text()
+  dots = [line for line in hlo.splitlines() if "stablehlo.dot_general" in line]
+  precisions = [m.group(1) if (m := re.search(r"precision = \[(\w+),", d)) else "DEFAULT" for d in dots]
+  assert len(precisions) >= 5 and set(precisions) == {"HIGHEST"}

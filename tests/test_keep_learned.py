@@ -10,7 +10,7 @@ import pytest
 
 from dpp_jax import checkpoint as ck
 from dpp_jax.hparams import HParams
-from dpp_jax.learners import kdpp
+from dpp_jax.learners import KernelExecution, kdpp
 from dpp_jax.sweep import make_sweep
 from dpp_jax.train import TrainConfig, make_trainer, rollout
 from toy_env import LineWorld
@@ -18,7 +18,7 @@ from toy_env import LineWorld
 ENV = LineWorld()
 # chunk_batches=1 (one batch per chunk): the stopped and the free run are two programs, and XLA
 # fuses larger chunks' sums differently in each (last-bit differences); per batch they are equal.
-LEARNER = kdpp(ENV.spec, capacity=64, prior="zero", chunk_batches=1)
+LEARNER = kdpp(ENV.spec, capacity=64, prior="zero", execution=KernelExecution(chunk_batches=1))
 # η ≠ η_explore on purpose; seeds 0–3 succeed early on this toy and keep learning after.
 HP = HParams(eta=1.0, eta_explore=2.0, gamma=0.9, sigma=0.1, tol=0.05)
 CFG = TrainConfig(iterations=10, rollouts=3, steps=30)

@@ -15,6 +15,7 @@ from dpp_jax.buffer import Transitions, buffer_add, buffer_init
 from dpp_jax.hparams import HParams
 from dpp_jax.learners.kdpp import kdpp
 from dpp_jax.learners.kernel import KernelConfig, kernel_learner
+from dpp_jax.learners.kernel_exec import KernelExecution
 from dpp_jax.learners.klspe import klspe
 from dpp_jax.learners.klspi import klspi
 from dpp_jax.sweep import make_sweep, run_sweep
@@ -105,7 +106,7 @@ def test_klspi_fit_equals_numpy_lstdq(x64, prior, ridge, column_block):
   cross term ΦᵀΦ'_π in one block and in blocks of 8 and 5 slots."""
   spec = LineWorld().spec
   hp = HP.as_arrays()
-  learner = klspi(spec, capacity=40, prior=prior, ridge=ridge, column_block=column_block)
+  learner = klspi(spec, capacity=40, prior=prior, ridge=ridge, execution=KernelExecution(column_block=column_block))
   prev, state, _, batches = _two_fits(learner, hp)
   ref = _Reference(spec, prev, state, batches, hp)
   gamma, n = 0.9, len(ref.act)
@@ -183,7 +184,7 @@ def test_klspi_tol_sweep_under_one_capacity_matches_separate_runs(column_block):
   batch's largest trip count, which must add nothing to the smaller dictionaries."""
   env = LineWorld()
   cfg = TrainConfig(iterations=5, rollouts=3, steps=20)
-  train = make_train(env, klspi(env.spec, capacity=48, column_block=column_block), cfg)
+  train = make_train(env, klspi(env.spec, capacity=48, execution=KernelExecution(column_block=column_block)), cfg)
   hp = HParams(eta_explore=1.0, gamma=0.9, sigma=0.1, state_bandwidth=2.0)
   sweep = make_sweep(hp, seeds=[0], grid={"tol": [0.02, 0.3, 0.9]})
   _, batched = run_sweep(train, sweep)

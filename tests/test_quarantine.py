@@ -25,7 +25,7 @@ from dpp_jax.evaluation import make_replay_fits
 from dpp_jax.features import rbf_grid
 from dpp_jax.hparams import HParams
 from dpp_jax.host import make_host_trainer
-from dpp_jax.learners import deep_dpp, kdpp, klspi, ludpp, lspi, sadpp
+from dpp_jax.learners import KernelExecution, deep_dpp, kdpp, klspi, ludpp, lspi, sadpp
 from dpp_jax.train import TrainConfig, make_trainer
 from dpp_jax.train_sampled import SampledConfig, make_sampled_train
 from toy_env import HostNaNLineWorld, LineState, LineWorld, nan_collect
@@ -172,7 +172,7 @@ def test_quarantined_rows_are_no_dictionary_or_active_set_candidates(bad_field):
   quarantined row equal those from the batch without that row."""
   poisoned, clean = _far_batch(bad_field)
   hp = HP.as_arrays()
-  kernel = kdpp(SPEC, capacity=32, gram="full")
+  kernel = kdpp(SPEC, capacity=32, execution=KernelExecution(gram="full"))
   # Jitted: one compile per learner for both batches (eagerly, each op of the fit compiles
   # on its own, ~80 s of the suite).
   fit = jax.jit(lambda b: kernel.fit(kernel.init(None, hp), buffer_add(buffer_init(12, 1), b), b, hp)[0])

@@ -89,59 +89,6 @@ def test_masked_solve_leaves_a_well_posed_system_bit_exact():
   np.testing.assert_array_equal(np.asarray(sol.x), np.asarray(plain))
 
 
-def _ill_conditioned(m=6, cond=1e9, seed=2):
-  """A symmetric positive definite [m, m] with eigenvalues 1 … 1/cond, and a nonsymmetric
-  one of the same singular values (float64)."""
-  rng = np.random.default_rng(seed)
-  q, _ = np.linalg.qr(rng.normal(size=(m, m)))
-  r, _ = np.linalg.qr(rng.normal(size=(m, m)))
-  s = np.geomspace(1.0, 1.0 / cond, m)
-  return (q * s) @ q.T, (q * s) @ r.T, rng.normal(size=m)
-
-
-def _first_accepted_level(a, used, tau, symmetric):
-  """The float64 reference of the acceptance rule: the first level whose factor's pivot
-  ratio (Cholesky: diag(L)², LU: |diag(U)|) is at least tau."""
-  import scipy.linalg as sl
-
-  scale = np.mean(np.diag(a)[used])
-  for level in solvers.JITTER_LEVELS:
-    aj = a + level * scale * np.diag(used.astype(float))
-    p = np.diag(np.linalg.cholesky(aj)) ** 2 if symmetric else np.abs(np.diag(sl.lu_factor(aj)[0]))
-    if p[used].min() / p[used].max() >= tau:
-      return level, aj
-  return solvers.JITTER_LEVELS[-1], aj
-
-
-@pytest.mark.parametrize("symmetric", [True, False])
-def test_min_pivot_ratio_retries_a_finite_but_numerically_singular_solve(x64, symmetric):
-  # cond 1e9 in float64: every factorisation succeeds at level 0, so finiteness alone
-  # accepts the exact system; a pivot-ratio floor of 1e-4 moves the solve to the first
-  # jitter level whose factor passes it, the float64 reference's choice.
-  spd, general, b = _ill_conditioned()
-  a = spd if symmetric else general
-  used = np.ones(6, bool)
-  plain = solvers.masked_solve(jnp.asarray(a), jnp.asarray(b), symmetric=symmetric)
-  assert float(plain.jitter) == 0.0
-  np.testing.assert_allclose(np.asarray(plain.x), np.linalg.solve(a, b), rtol=1e-5)
-  level, aj = _first_accepted_level(a, used, 1e-4, symmetric)
-  assert level > 0
-  sol = solvers.masked_solve(jnp.asarray(a), jnp.asarray(b), symmetric=symmetric, min_pivot_ratio=1e-4)
-  assert float(sol.jitter) == pytest.approx(level)
-  np.testing.assert_allclose(np.asarray(sol.x), np.linalg.solve(aj, b), rtol=1e-8)
-  # A floor the exact system passes changes nothing.
-  loose = solvers.masked_solve(jnp.asarray(a), jnp.asarray(b), symmetric=symmetric, min_pivot_ratio=1e-12)
-  assert float(loose.jitter) == 0.0
-  np.testing.assert_allclose(np.asarray(loose.x), np.asarray(plain.x), rtol=1e-6)
-
-
-def test_pivot_ratio_reads_the_used_pivots_only():
-  pivots = jnp.asarray([4.0, 1.0, 1e-8, 2.0])
-  assert float(solvers.pivot_ratio(pivots, jnp.asarray([1.0, 1.0, 0.0, 1.0]))) == pytest.approx(0.25)
-  assert float(solvers.pivot_ratio(pivots, jnp.ones(4))) == pytest.approx(2.5e-9)
-  assert float(solvers.pivot_ratio(pivots, jnp.zeros(4))) == 1.0
-
-
 def _prefix_systems(sizes, c=40, seed=0):
   """Gram matrices whose used features are the first `size` of c (zero rows/columns beyond)."""
   rng = np.random.default_rng(seed)

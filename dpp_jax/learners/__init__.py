@@ -8,6 +8,7 @@ from dpp_jax.learners.base import Learner
 from dpp_jax.learners.deep import DeepConfig, DeepState, deep_dpp, deep_fqi
 from dpp_jax.learners.kdpp import KDPPConfig, KDPPState, kdpp
 from dpp_jax.learners.kernel import KernelConfig, KernelState, kernel_learner
+from dpp_jax.learners.kernel_exec import KernelExecution
 from dpp_jax.learners.klspe import klspe
 from dpp_jax.learners.klspi import klspi
 from dpp_jax.learners.linear import DualState, LinearConfig, PrimalState, linear_learner, lspe, lspi, sadpp
@@ -30,7 +31,7 @@ def make_learner(name: str, spec, **config):
 
 
 __all__ = [
-  "DeepConfig", "DeepState", "DualState", "GRID_ALGOS", "KDPPConfig", "KDPPState", "KERNEL_ALGOS", "KernelConfig", "KernelState", "LEARNERS",
+  "DeepConfig", "DeepState", "DualState", "GRID_ALGOS", "KDPPConfig", "KDPPState", "KERNEL_ALGOS", "KernelConfig", "KernelExecution", "KernelState", "LEARNERS",
   "LUDPPConfig", "LUDPPState", "Learner", "LinearConfig", "PrimalState", "deep_dpp", "deep_fqi", "kdpp", "kernel_learner", "klspe", "klspi",
   "linear_learner", "local_learner", "lspe", "lspi", "ludpp", "lulspi", "make_learner", "sadpp",
 ]

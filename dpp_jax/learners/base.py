@@ -48,7 +48,7 @@ from dpp_jax import operators
 class CapacityPlan(NamedTuple):
   """How a learner with a fixed-capacity state (a kernel dictionary) runs at a smaller
   capacity while its state fits, so that an iteration's cost follows what the state
-  holds, not what it could hold (`train.bucketed_run`; `KernelConfig.buckets`).
+  holds, not what it could hold (`train.bucketed_run`; `KernelExecution.buckets`).
 
   Attributes:
     ladder: the capacities, ascending; the last is the learner's own.
@@ -122,3 +122,10 @@ def check_swept_fields(learner: Learner, names) -> None:
 def policy_snapshot(learner: Learner, state):
   """`learner.snapshot(state)`, or the whole state for a learner that defines none."""
   return state if learner.snapshot is None else learner.snapshot(state)
+
+
+class ExecutionOptions:
+  """Base of a learner's execution settings: how it computes, not what it computes.
+
+  Checkpoints record them but do not compare them: a run may resume with other ones.
+  """

@@ -36,7 +36,8 @@ def kdpp(spec: EnvSpec, config: KernelConfig | None = None, **overrides) -> Lear
 
   Args:
     spec: the environment's static spec (action table, observation scale).
-    config: static configuration; keyword overrides build one (``kdpp(spec, capacity=512)``).
+    config: static configuration; keyword overrides build one (``kdpp(spec, capacity=512)``; how the fit
+      is computed: ``execution=KernelExecution(...)``, `dpp_jax.learners.kernel_exec`).
 
   Returns:
     A `Learner` named ``"kdpp"`` whose state is a `KDPPState`. It reads η, γ, σ, TOL and

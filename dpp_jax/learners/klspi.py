@@ -27,7 +27,8 @@ def klspi(spec: EnvSpec, config: KernelConfig | None = None, **overrides) -> Lea
 
   Args:
     spec: the environment's static spec (action table, observation scale).
-    config: static configuration; keyword overrides build one (``klspi(spec, capacity=512)``).
+    config: static configuration; keyword overrides build one (``klspi(spec, capacity=512)``; how the fit
+      is computed: ``execution=KernelExecution(...)``, `dpp_jax.learners.kernel_exec`).
 
   Returns:
     A `Learner` named ``"klspi"`` whose state is a `KernelState` (α and b of Q). It reads
