@@ -138,7 +138,7 @@ def help_epilog() -> str:
   from dpp_jax.presets import ENV_PRESETS
 
   families = {
-    "kernel dictionary (--capacity, --buckets, --column-block, --chunk-batches, --cross-precision, --ridge, --prior, --regularizer, --ridge-centre)": learner_registry.KERNEL_ALGOS,
+    "kernel dictionary (--capacity, --ridge, --prior, --regularizer; how it runs: --buckets, --column-block, --chunk-batches)": learner_registry.KERNEL_ALGOS,
     "RBF grid (--rbf-per-dim, --solver; ludpp/lulspi: --nearest, --active-capacity)": learner_registry.GRID_ALGOS,
     "neural (--learning-rate)": tuple(a for a in learner_registry.LEARNERS
                                       if a not in learner_registry.KERNEL_ALGOS + learner_registry.GRID_ALGOS),
@@ -174,23 +174,21 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _add_kernel_flags(p: argparse.ArgumentParser) -> None:
-  """The kernel learners' static options (`KERNEL_OPTIONS`)."""
+  """The kernel learners' static options: what they compute (`KERNEL_OPTIONS`) and how the
+  fit runs (`KERNEL_EXECUTION_OPTIONS`, a `KernelExecution`: the same result up to rounding)."""
   p.add_argument("--capacity", type=int, help="kernel dictionary capacity C")
-  p.add_argument("--buckets", type=int, help="kernel learners: smallest capacity bucket (default 1024; 0 runs every "
-                 "iteration at C): the loop works at B, 4B, … slots while the dictionary fits; each "
-                 "bucket is one more copy of the iteration to compile")
-  p.add_argument("--column-block", type=int, help="kernel learners: kernel rows in blocks of this many slots, over "
-                 "the filled ones only (default: 128 on the CPU, one block on a GPU; 0: one block)")
-  p.add_argument("--chunk-batches", type=int, help="kernel learners: sum the reused samples in chunks of this many "
-                 "iterations' batches (default: 2 on the CPU, 1 on a GPU)")
-  p.add_argument("--cross-precision", choices=["highest", "high", "default"],
-                 help="KLSPI: precision of LSTD-Q's cross term (default highest; high = bf16x3, default = TF32 on a GPU)")
   p.add_argument("--ridge", choices=["feature", "sor"], help="KDPP ridge form")
   p.add_argument("--prior", choices=["zero", "mean", "min"], help="kernel learners: the value of Ψ away from data")
   p.add_argument("--regularizer", choices=["sigma2_n", "sigma2"],
                  help="kernel learners: ridge scale σ²·N (Alg. 4 line 13) or σ² (eqs. 5.1-5.3)")
-  p.add_argument("--ridge-centre", choices=["zero", "previous"],
-                 help="kernel learners: the ridge pulls α to 0 (eqs. 5.1-5.3) or to the previous iterate's α")
+  run = p.add_argument_group("kernel learners, how the fit runs (KernelExecution; the same result up to rounding)")
+  run.add_argument("--buckets", type=int, help="smallest capacity bucket (default 1024; 0 runs every iteration at "
+                   "C): the loop works at B, 4B, … slots while the dictionary fits; each bucket is one more copy "
+                   "of the iteration to compile")
+  run.add_argument("--column-block", type=int, help="kernel rows in blocks of this many slots, over the filled ones "
+                   "only (default: 128 on the CPU, one block on a GPU; 0: one block)")
+  run.add_argument("--chunk-batches", type=int, help="sum the reused samples in chunks of this many iterations' "
+                   "batches (default: 2 on the CPU, 1 on a GPU)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -258,15 +256,16 @@ def build_env(args):
   return envs_mjx.make_env(args.env)
 
 
-# The kernel learners' static options that flags of the same names (dashed) override.
-KERNEL_OPTIONS = ("capacity", "buckets", "column_block", "chunk_batches", "cross_precision", "ridge", "prior",
-                  "regularizer", "ridge_centre")
+# The kernel learners' static options that flags of the same names (dashed) override: the
+# algorithm's (KernelConfig) and how it runs (KernelConfig.execution, a KernelExecution).
+KERNEL_OPTIONS = ("capacity", "ridge", "prior", "regularizer")
+KERNEL_EXECUTION_OPTIONS = ("buckets", "column_block", "chunk_batches")
 
 
 def learner_options(args, env, preset, train_cfg) -> dict:
   """The static learner configuration from the preset and the flags of the algorithm's family."""
   if args.algo not in learner_registry.KERNEL_ALGOS:
-    for flag in KERNEL_OPTIONS:
+    for flag in KERNEL_OPTIONS + KERNEL_EXECUTION_OPTIONS:
       if getattr(args, flag) is not None:
         raise ValueError(f"--{flag.replace('_', '-')} applies to the kernel learners ({', '.join(learner_registry.KERNEL_ALGOS)}), "
                          f"not to {args.algo}")
@@ -287,6 +286,10 @@ def learner_options(args, env, preset, train_cfg) -> dict:
   for name in KERNEL_OPTIONS:
     if getattr(args, name) is not None:
       options[name] = getattr(args, name)
+  execution = {name: getattr(args, name) for name in KERNEL_EXECUTION_OPTIONS if getattr(args, name) is not None}
+  if execution:
+    base = options.get("execution", learner_registry.KernelExecution())
+    options["execution"] = dataclasses.replace(base, **execution)
   return options
 
 

@@ -230,14 +230,15 @@ def test_keeping_options_and_the_reading_flags_reach_the_run(tmp_path, capsys):
   code = cli.main([
     "--dof", "2", "--angles", "absolute", "--kinematics", "analytic", "--preset", "thesis", "--iterations", "3",
     "--rollouts", "2", "--steps", "10", "--seeds", "2", "--capacity", "64", "--keep-best", "--stop-at-success",
-    "--ridge-centre", "previous", "--out", str(out),
+    "--column-block", "8", "--buckets", "0", "--out", str(out),
   ])
   assert code == 0
   assert "best-policy snapshot" in capsys.readouterr().out
   summary = json.loads((out / "summary.json").read_text())
   assert summary["train_config"]["keep_best"] and summary["train_config"]["stop_at_success"]
   assert summary["learner_config"]["regularizer"] == "sigma2"  # the thesis preset's reading
-  assert summary["learner_config"]["ridge_centre"] == "previous"
+  assert summary["learner_config"]["execution"]["column_block"] == 8  # how it ran, beside what it computed
+  assert summary["learner_config"]["execution"]["buckets"] == 0
   with open(out / "metrics.csv") as f:
     rows = list(csv.DictReader(f))
   assert {"best_test_reward", "best_success", "stopped", "solve_jitter"} <= set(rows[0])
@@ -275,5 +276,12 @@ def test_float32_kernel_runs_from_10_dof_get_the_precision_note():
 def test_kernel_flags_are_refused_for_other_learners(capsys):
   assert cli.main(["--algo", "sadpp", "--dof", "2", "--regularizer", "sigma2"]) == 2
   assert "--regularizer applies to the kernel learners" in capsys.readouterr().err
-  assert cli.main(["--algo", "sadpp", "--dof", "2", "--ridge-centre", "previous"]) == 2
-  assert "--ridge-centre applies to the kernel learners" in capsys.readouterr().err
+  assert cli.main(["--algo", "sadpp", "--dof", "2", "--chunk-batches", "2"]) == 2
+  assert "--chunk-batches applies to the kernel learners" in capsys.readouterr().err
+
+
+def test_bad_kernel_execution_values_are_refused_with_one_line(capsys):
+  assert cli.main(["--dof", "2", "--column-block", "-1"]) == 2
+  assert "dpp-train: error: column_block=-1 is out of range: allowed >= 0" in capsys.readouterr().err
+  assert cli.main(["--dof", "2", "--buckets", "-4"]) == 2
+  assert "dpp-train: error: buckets must be an integer >= 0" in capsys.readouterr().err
