@@ -229,4 +229,4 @@ def ridge_dual(phi, y, sigma, weights=None):
   phi_w = phi * root_w[:, None]
   k = jnp.matmul(phi_w, phi_w.T, precision=HIGHEST)
   dual = spd_solve(k + sigma**2 * n * jnp.eye(k.shape[0], dtype=k.dtype), root_w * y)
-  return jnp.matmul(dual, phi_w, precision=HIGHEST)  # vᵀΦ, not Φᵀv: see `accumulate_chunk`
+  return jnp.matmul(dual, phi_w, precision=HIGHEST)  # vᵀΦ, not Φᵀv: see `kernel.chunk_sums`

@@ -28,7 +28,7 @@ import numpy as np  # noqa: E402
 
 import envs_mjx  # noqa: E402
 from dpp_jax.kernels import HIGHEST, gaussian_kernel_matrix  # noqa: E402
-from dpp_jax.learners import kdpp  # noqa: E402
+from dpp_jax.learners import KernelExecution, kdpp  # noqa: E402
 from dpp_jax.presets import thesis_preset  # noqa: E402
 from dpp_jax.sweep import make_sweep, timed_sweep  # noqa: E402
 from dpp_jax.train import make_train  # noqa: E402
@@ -44,13 +44,15 @@ def bench_train(dof: int, batch: int, iterations: int | None, kinematics: str, c
   learner_kw = dict(preset.learner)
   if capacity:
     learner_kw["capacity"] = capacity
+  execution = {}
   if buckets is not None:
-    learner_kw["buckets"] = buckets
+    execution["buckets"] = buckets
   if column_block is not None:
-    learner_kw["column_block"] = column_block
+    execution["column_block"] = column_block
   if successor_rows is not None:
-    learner_kw["successor_rows"] = bool(successor_rows)
-  learner = kdpp(env.spec, **learner_kw)
+    execution["successor_rows"] = bool(successor_rows)
+  learner = kdpp(env.spec, **learner_kw, execution=KernelExecution(**execution))
+  run = learner.config.execution
   sweep = make_sweep(preset.hparams, seeds=range(batch))
   _, metrics, seconds = timed_sweep(make_train(env, learner, cfg), sweep)
   compile_s, run_s = seconds["compile_s"], seconds["run_s"]
@@ -58,8 +60,8 @@ def bench_train(dof: int, batch: int, iterations: int | None, kinematics: str, c
   size = np.asarray(metrics["dictionary_size"])[:, -1]
   return dict(
     dof=dof, batch=batch, iterations=cfg.iterations, rollouts=cfg.rollouts, steps=cfg.steps,
-    capacity=learner.config.capacity, buckets=learner.config.buckets,
-    column_block=learner.config.column_block, successor_rows=learner.config.successor_rows, kinematics=kinematics, compile_s=compile_s, run_s=run_s,
+    capacity=learner.config.capacity, buckets=run.buckets, column_block=run.column_block,
+    successor_rows=run.successor_rows, kinematics=kinematics, compile_s=compile_s, run_s=run_s,
     s_per_iteration=run_s / cfg.iterations, samples_per_s=samples / run_s,
     dict_size_mean=float(size.mean()), dict_full=int(np.asarray(metrics["dictionary_full"]).any(axis=1).sum()),
     success_ever=float(np.asarray(metrics["success"]).any(axis=1).mean()),
@@ -129,11 +131,11 @@ def main(argv=None):
   p.add_argument("--batch", default="1,100")
   p.add_argument("--iterations", type=int, default=None, help="override T (default: the thesis's 50)")
   p.add_argument("--capacity", default="", help="dictionary capacities C, e.g. 256,1024,4096 (default: the preset's)")
-  p.add_argument("--buckets", default="", help="KernelConfig.buckets values, e.g. 0,256 (0: every fit at the "
+  p.add_argument("--buckets", default="", help="KernelExecution.buckets values, e.g. 0,256 (0: every fit at the "
                  "full capacity; default: the library's)")
-  p.add_argument("--column-block", default="", help="KernelConfig.column_block values, e.g. 0,128 (0: the kernel "
+  p.add_argument("--column-block", default="", help="KernelExecution.column_block values, e.g. 0,128 (0: the kernel "
                  "rows at all C slots at once; default: the library's)")
-  p.add_argument("--successor-rows", default="", help="KernelConfig.successor_rows values, e.g. 0,1 (default: "
+  p.add_argument("--successor-rows", default="", help="KernelExecution.successor_rows values, e.g. 0,1 (default: "
                  "the library's, on)")
   p.add_argument("--kinematics", default="mjx")
   p.add_argument("--pref-states", type=int, default=10000)

@@ -7,7 +7,7 @@ iteration k; that iteration's batch is collected exactly as `dpp_jax.train.learn
 the same data:
 
   (a) the library's jitted `learner.fit` (float32, after a warm-up call, `block_until_ready`)
-      at the capacity bucket the run itself uses for that iteration (`KernelConfig.buckets`,
+      at the capacity bucket the run itself uses for that iteration (`KernelExecution.buckets`,
       `train.bucketed_run`), and at the full capacity C for comparison;
   (b) `numpy_fit` below, float64, written from the equations of
       `dpp_jax/learners/kernel.py`'s module docstring (no library function inside it):
@@ -132,7 +132,7 @@ def dpp_targets(psi_s, psi_next, actions, rewards, gamma, eta):
 
 
 def fit_on_dictionary(points, prev_points, prev_alpha, prev_offset, obs, actions, rewards, next_obs, obs_scale,
-                      table, hp, prior="zero", regularizer="sigma2", ridge_centre="zero"):
+                      table, hp, prior="zero", regularizer="sigma2"):
   """Steps 2–4 of one KDPP iteration on a given (grown) dictionary `points`.
 
   2. targets y = OΨ_k over all N reused samples, Ψ_k the previous iterate (its own
@@ -140,8 +140,7 @@ def fit_on_dictionary(points, prev_points, prev_alpha, prev_offset, obs, actions
      the prior b = 0, mean y or min y;
   3. α* = (ΦᵀΦ + λI)⁻¹ Φᵀ(y − b) (eqs. 3.23, 5.3–5.7, ridge = "feature"), Φ [N, C'] built
      from scratch, λ = σ² ("sigma2", eqs. 5.1–5.3) or σ²N ("sigma2_n", Alg. 4 line 13),
-     solved by Cholesky; with ridge_centre = "previous" the ridge is λ‖α − α_k‖² (α_k
-     padded with 0 for the new entries): Φᵀ(y − b) + λα_k on the right;
+     solved by Cholesky;
   4. one-shot: α_{k+1} = α*, b_{k+1} = b.
 
   Returns:
@@ -159,14 +158,12 @@ def fit_on_dictionary(points, prev_points, prev_alpha, prev_offset, obs, actions
   a = phi.T @ phi
   a[np.diag_indices_from(a)] += lam
   rhs = phi.T @ (y - b)
-  if ridge_centre == "previous":
-    rhs[:prev_alpha.shape[0]] += lam * prev_alpha
   alpha = sla.cho_solve(sla.cho_factor(a, lower=True, check_finite=False), rhs, check_finite=False)
   return dict(alpha=alpha, offset=b, y=y)
 
 
 def numpy_fit(prev_points, prev_alpha, prev_offset, obs, actions, rewards, next_obs, batch_size, obs_scale, table,
-              hp, capacity, prior="zero", regularizer="sigma2", ridge_centre="zero"):
+              hp, capacity, prior="zero", regularizer="sigma2"):
   """One KDPP iteration k (`dpp_jax.learners.kernel.fit`'s equations) in float64.
 
   `obs`, `actions`, `rewards`, `next_obs` are the N reused samples (valid rows only, in
@@ -185,7 +182,7 @@ def numpy_fit(prev_points, prev_alpha, prev_offset, obs, actions, rewards, next_
   points, added, full = ald_grow(prev_points, candidates, hp["tol"], rho, capacity)
   t1 = time.perf_counter()
   out = fit_on_dictionary(points, prev_points, prev_alpha, prev_offset, obs, actions, rewards, next_obs, obs_scale,
-                          table, hp, prior, regularizer, ridge_centre)
+                          table, hp, prior, regularizer)
   return dict(out, points=points, added=added, full=full, ald_s=t1 - t0, solve_s=time.perf_counter() - t1)
 
 
@@ -232,19 +229,19 @@ def bench_dof(dof: int, iterations: int, repeats: int, psi_states: int, kinemati
   from threadpoolctl import threadpool_limits
 
   from dpp_jax.buffer import buffer_add
-  from dpp_jax.learners import kdpp
+  from dpp_jax.learners import KernelExecution, kdpp
   from dpp_jax.presets import thesis_preset
   from dpp_jax.train import loop_init, loop_run, make_loop
 
   preset = thesis_preset(dof)
   cfg = dataclasses.replace(preset.train, iterations=iterations)
   env = envs_mjx.make_env("reacher", dof=dof, kinematics=kinematics)
-  options = dict(preset.learner)
+  execution = {}
   if buckets is not None:
-    options["buckets"] = buckets
+    execution["buckets"] = buckets
   if chunk_batches is not None:
-    options["chunk_batches"] = chunk_batches
-  learner = kdpp(env.spec, **options)
+    execution["chunk_batches"] = chunk_batches
+  learner = kdpp(env.spec, **preset.learner, execution=KernelExecution(**execution))
   hp = preset.hparams.as_arrays()
   loop = make_loop(env, learner, cfg)
 
@@ -325,7 +322,7 @@ def bench_dof(dof: int, iterations: int, repeats: int, psi_states: int, kinemati
   # The library's fit once more in float64 (x64 on, the same inputs cast), with the Gram
   # recomputed (gram="full": the carried incremental Gram holds the run's float32 rounding):
   # separates the float32 rounding from any difference in what is computed.
-  learner64 = kdpp(env.spec, **dict(preset.learner, gram="full"))
+  learner64 = kdpp(env.spec, **preset.learner, execution=KernelExecution(gram="full"))
   new64 = None
   if not light:
     with jax.enable_x64(True):
@@ -402,9 +399,9 @@ def main(argv=None):
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--light", action="store_true", help="skip the full-capacity timing and the float64 library fit "
                  "(for large n)")
-  p.add_argument("--buckets", type=int, help="KernelConfig.buckets for the run (default: the preset's; 256 "
+  p.add_argument("--buckets", type=int, help="KernelExecution.buckets for the run (default: the preset's; 256 "
                  "puts a 5-DOF run's few hundred entries in a 256- or 1024-slot bucket instead of C = 1024)")
-  p.add_argument("--chunk-batches", type=int, help="KernelConfig.chunk_batches for the run (default: the preset's, "
+  p.add_argument("--chunk-batches", type=int, help="KernelExecution.chunk_batches for the run (default: the preset's, "
                  "None: two batches per chunk on the CPU)")
   p.add_argument("--json", help="write the rows here")
   args = p.parse_args(argv)

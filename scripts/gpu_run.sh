@@ -57,16 +57,16 @@ S=_s${SEED_OFFSET:-0}
 
 for s in "$@"; do
   case $s in
-    # issue 19: the kernel rows in blocks of 128 filled slots (KernelConfig.column_block) against one block, on the card.
+    # issue 19: the kernel rows in blocks of 128 filled slots (KernelExecution.column_block) against one block, on the card.
     column_block) stage column_block 300 python3 scripts/bench.py --dofs 5,40 --batch 100 --iterations 10 \
                     --kinematics analytic --column-block 0,128 --pref-capacity "" --json /tmp/res/bench_column_block.json ;;
     # issue 19, item 1: the roofline table on the card (FLOPs and bytes per operation against measured ceilings).
     roofline) stage roofline${ROOF_TAG:-} 300 python3 scripts/roofline.py --dofs "${ROOF_DOFS:-5,20,40}" \
                 --capacity "${ROOF_C:-1024,4096}" --json /tmp/res/roofline_gpu${ROOF_TAG:-}.json ${ROOF_EXTRA:-} ;;
-    # issue 19, item 2: KLSPI's cross term at bf16x3 and TF32 (KernelConfig.cross_precision), error and speed.
+    # issue 19, item 2: KLSPI's cross term at bf16x3 and TF32 (the product alone: the library keeps HIGHEST), error and speed.
     cross_precision) stage cross_precision 240 python3 scripts/roofline.py --dofs "${ROOF_DOFS:-20,40}" --capacity 4096 \
                        --cross-precisions high,default --json /tmp/res/cross_precision.json ;;
-    # issue 19: KernelConfig.successor_rows (the next states' kernel rows from the next row) against off, on the card.
+    # issue 19: KernelExecution.successor_rows (the next states' kernel rows from the next row) against off, on the card.
     successor_rows) stage successor_rows 200 python3 scripts/bench.py --dofs "${SUCC_DOFS:-10}" --batch 100 --iterations 10 \
                       --kinematics analytic --successor-rows 0,1 --pref-capacity "" --json /tmp/res/bench_successor_rows.json ;;
     bench40) stage bench40 100 python3 scripts/bench.py --dofs 40 --batch 1 --kinematics analytic \

@@ -8,6 +8,8 @@ The thesis leaves choices open that change what KDPP learns. Each is an axis her
   - dynamic (vmapped in the same program): every `HParams` field given as a comma list,
     e.g. ``--action-bandwidth 1,11.43`` (11.43 = 1/0.0875: a kernel on the raw radian
     increments with ρ = 1, §5.2.1) or ``--state-bandwidth`` scaled with √n.
+(`KernelConfig.ridge_centre` and `min_pivot_ratio`, two axes of earlier rounds, left the
+library after them; their rows are in docs/results.md, run at commit e782bfb or before.)
 The base settings are a preset's (``--preset thesis``: §5.2.1's values). Every grid point
 runs `--seeds` seeds from `--seed-offset`, so settings chosen on seeds 0–9 are reported on
 fresh seeds with ``--seed-offset 100``. Each static combination's rows are appended to
@@ -50,7 +52,6 @@ def main(argv=None):
   p.add_argument("--angles", default="absolute", help="comma list of relative, absolute")
   p.add_argument("--regularizer", default="sigma2_n", help="comma list of sigma2_n, sigma2")
   p.add_argument("--prior", default=None, help="comma list of zero, mean, min (default: the preset's)")
-  p.add_argument("--ridge-centre", default="zero", help="comma list of zero, previous (KernelConfig.ridge_centre)")
   p.add_argument("--preset", default="thesis")
   p.add_argument("--capacity", type=int, default=None, help="dictionary capacity (default: the preset's)")
   p.add_argument("--kinematics", default="analytic")
@@ -63,8 +64,6 @@ def main(argv=None):
   p.add_argument("--save-metrics", help="directory: the per-iteration metrics of each static combination as .npz")
   for flag, field in HPARAM_FLAGS.items():
     p.add_argument(f"--{flag}", type=_float_list, default=None, help=f"{field} (comma list: vmapped grid)")
-  p.add_argument("--min-pivot-ratio", type=float, default=0.0,
-                 help="KernelConfig.min_pivot_ratio: retry a solve whose factor's pivot ratio is below it (0: off)")
   p.add_argument("--x64", action="store_true", help="run in float64 (is float32 what limits a reading?)")
   args = p.parse_args(argv)
   if args.markdown:
@@ -78,18 +77,16 @@ def main(argv=None):
 
   grid = {f: getattr(args, f) for f in HPARAM_FLAGS.values() if getattr(args, f) is not None}
   statics = itertools.product(args.algos.split(","), map(int, args.dofs.split(",")), args.angles.split(","),
-                              args.regularizer.split(","), (args.prior or "").split(","), args.ridge_centre.split(","))
-  for algo, dof, angles, regularizer, prior, centre in statics:
+                              args.regularizer.split(","), (args.prior or "").split(","))
+  for algo, dof, angles, regularizer, prior in statics:
     preset = get_preset(args.preset, dof)
     cfg = dataclasses.replace(preset.train, iterations=args.iterations or preset.train.iterations,
                               stop_at_success=args.stop_at_success)
-    options = dict(preset.learner, regularizer=regularizer, ridge_centre=centre)
+    options = dict(preset.learner, regularizer=regularizer)
     if prior:
       options["prior"] = prior
     if args.capacity:
       options["capacity"] = args.capacity
-    if args.min_pivot_ratio:
-      options["min_pivot_ratio"] = args.min_pivot_ratio
     env = envs_mjx.make_env("reacher", dof=dof, angles=angles, kinematics=args.kinematics)
     learner = make_learner(algo, env.spec, **options)
     sweep = make_sweep(preset.hparams, seeds=range(args.seed_offset, args.seed_offset + args.seeds), grid=grid)
@@ -104,13 +101,13 @@ def main(argv=None):
     rows = [dict(static, **row) for row in summarise_grid(metrics, sweep)]
     if args.save_metrics:
       os.makedirs(args.save_metrics, exist_ok=True)
-      name = f"{algo}_{dof}_{angles}_{regularizer}_{options['prior']}{'_prev' if centre == 'previous' else ''}_s{args.seed_offset}{'_x64' if args.x64 else ''}{f'_mp{args.min_pivot_ratio:g}' if args.min_pivot_ratio else ''}.npz"
+      name = f"{algo}_{dof}_{angles}_{regularizer}_{options['prior']}_s{args.seed_offset}{'_x64' if args.x64 else ''}.npz"
       np.savez_compressed(os.path.join(args.save_metrics, name), seeds=np.asarray(sweep.seeds),
                           grid=json.dumps(sweep.grid), **{k: np.asarray(v) for k, v in metrics.items()})
     with open(args.json, "a") as f:
       for row in rows:
         f.write(json.dumps(row) + "\n")
-    print(f"# {algo} n={dof} {angles} {regularizer} prior={options['prior']} centre={centre}: {sweep.size} runs, {seconds:.0f} s",
+    print(f"# {algo} n={dof} {angles} {regularizer} prior={options['prior']}: {sweep.size} runs, {seconds:.0f} s",
           file=sys.stderr, flush=True)
     for row in rows:
       print(_format(row), flush=True)

@@ -62,6 +62,7 @@ from dpp_jax import solvers  # noqa: E402
 from dpp_jax.buffer import Buffer, Transitions  # noqa: E402
 from dpp_jax.dictionary import KernelDictionary, dictionary_gram  # noqa: E402
 from dpp_jax.learners import kernel  # noqa: E402
+from dpp_jax.learners import kernel_exec  # noqa: E402
 from dpp_jax.presets import thesis_preset  # noqa: E402
 from dpp_jax.results import device_name  # noqa: E402
 
@@ -201,7 +202,7 @@ def model_state_kernel(r, c, ds, dim):
 
 
 def model_kernel_rows(s):
-  """accumulate_chunk's k_s(s), k_s(s') and φ = k_s(s)·k_a(a) on one chunk."""
+  """chunk_sums's k_s(s), k_s(s') and φ = k_s(s)·k_a(a) on one chunk."""
   one = model_state_kernel(s.b, s.c, s.n, s.d)
   return one * 2 + Cost(flops=s.b * s.c, bytes=F32 * 2 * s.b * s.c)
 
@@ -249,7 +250,7 @@ def model_features(s, r):
 
 
 def model_gram(s, rows, added, window):
-  """incremental_gram: the new samples' φ and Φ_newᵀΦ_new (+ the old Gram, read and
+  """kernel_exec.incremental_gram: the new samples' φ and Φ_newᵀΦ_new (+ the old Gram, read and
   written); with `added` new slots, ceil(added/W) windows, each over the old rows: φ
   recomputed, [B, W] gathered, Φᵀ·sub ([C, W])."""
   cost = model_features(s, s.b) + Cost(flops=2 * s.b * s.c**2 + s.c**2 + s.b * s.c,
@@ -319,10 +320,7 @@ def group(n, c, n_samples, args, rows_out, ceil):
   s = Shape(n=n, c=c, b=b, a=spec.action_table.shape[0])
   chunks = n_samples // b
   hp = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), preset.hparams)
-  learner_kw = dict(preset.learner, capacity=c)
-  if "buckets" in {f.name for f in dataclasses.fields(kernel.KernelConfig)}:
-    learner_kw["buckets"] = 0
-  config = kernel.KernelConfig(**learner_kw)
+  config = kernel.KernelConfig(**dict(preset.learner, capacity=c), execution=kernel_exec.KernelExecution(buckets=0))
   kss = {name: kernel.kernel_spec(spec, config, *cell) for name, cell in LEARNERS.items()}
   ks0 = kss["KDPP"]
   rho_s, rho_a = kernel.bandwidths(ks0, hp)
@@ -360,7 +358,7 @@ def group(n, c, n_samples, args, rows_out, ceil):
   def old_gram(buf, d, ka):
     def body(i, acc):
       g, fs = acc
-      rows = kernel.buffer_rows(buf.data, i, b)
+      rows = kernel_exec.buffer_rows(buf.data, i, b)
       phi = kernel.features(ks0, d, ka, rows.obs, rows.action, rho_s)
       return g + solvers.gram(phi), fs + jnp.sum(phi, 0)
     g, fs = jax.lax.fori_loop(0, sub_chunks, body, (jnp.zeros((c, c)), jnp.zeros((c,))))
@@ -372,11 +370,11 @@ def group(n, c, n_samples, args, rows_out, ceil):
                              gram=g_old, feature_sum=fs_old)
 
   # Learner-independent rows ---------------------------------------------------------
-  rows0 = kernel.buffer_rows(buffer.data, 0, b)
+  rows0 = kernel_exec.buffer_rows(buffer.data, 0, b)
   valid_b = jnp.ones((b,), bool)
 
   # Every array is an argument of the timed function (no closed-over constants to fold).
-  def kernel_rows(d, ka, rows, rho_s):  # accumulate_chunk's kernel rows
+  def kernel_rows(d, ka, rows, rho_s):  # chunk_sums's kernel rows
     ks_tm1 = kernel.state_kernel(ks0, d, rows.obs, rho_s)
     ks_t = kernel.state_kernel(ks0, d, rows.next_obs, rho_s)
     return ks_tm1, ks_t, ks_tm1 * ka[:, rows.action].T
@@ -396,14 +394,14 @@ def group(n, c, n_samples, args, rows_out, ceil):
   added = int(added)
   add("all", None, f"ALD insert, dictionary at C−B, novel batch (+{added} of {b})", model_ald(s, added), sec, cs)
 
-  gram_update = lambda st, gr, ka, buf, bt, h, v: kernel.incremental_gram(ks0, st, gr, ka, buf, bt, h, v)
+  gram_update = lambda st, gr, ka, buf, bt, h, v: kernel.gram(ks0, st, gr, ka, buf, bt, h, v)
   t_gram, cs, (gram, phi_sum) = timed(gram_update, state, grown, k_a, buffer, batch, hp, valid_b,
                                       repeats=args.repeats)
-  add("all", None, "Gram update, full dictionary: Φ_newᵀΦ_new", model_gram(s, n_samples, 0, config.gram_window),
+  add("all", None, "Gram update, full dictionary: Φ_newᵀΦ_new", model_gram(s, n_samples, 0, config.execution.gram_window),
       t_gram, cs)
 
   if added:
-    window = config.gram_window
+    window = config.execution.gram_window
     per_old_chunk = -(-added // window) * (t_rows / 2 + 2 * b * c * window / (ceil["matmul_gflops"] * 1e9))
     g_rows = fit_rows(b, n_samples, per_old_chunk, args.max_seconds)
     g_rows = n_samples if g_rows >= n_samples else max(2 * b, g_rows - b)  # (N − B) old rows
@@ -415,7 +413,7 @@ def group(n, c, n_samples, args, rows_out, ceil):
   # Per-learner rows ---------------------------------------------------------------
   solved = set()
   for name, ks in kss.items():
-    def values(gr, ks_tm1, ks_t, phi, rows, h, ks=ks):  # accumulate_chunk's targets
+    def values(gr, ks_tm1, ks_t, phi, rows, h, ks=ks):  # chunk_sums's targets
       f_t = kernel.all_values(gr, ks_t)
       y = kernel.one_step_targets(ks, kernel.all_values(gr, ks_tm1), rows.action, rows.reward, f_t, h)
       rhs = rows.reward if ks.lstd else y
@@ -429,17 +427,17 @@ def group(n, c, n_samples, args, rows_out, ceil):
 
     t_cross = 0.0
     if ks.lstd:
-      def cross(acc, ka, ks_t, f_t, phi):  # accumulate_chunk's LSTD-Q lines
+      def cross(acc, ka, ks_t, f_t, phi):  # chunk_sums's LSTD-Q lines
         greedy = jnp.argmax(f_t, axis=1)
         return acc + jnp.matmul(phi.T, ks_t * ka[:, greedy].T, precision=HIGHEST)
 
       t_cross, cs, _ = timed(cross, jnp.zeros((c, c)), k_a, ks_t, f_t, phi, repeats=args.repeats)
       add(name, n_samples, f"cross term Φᵀ Φ'_π (per chunk ×{chunks})", model_cross(s) * chunks, t_cross * chunks, cs)
-      precision_rows(add, name, ks, s, chunks, n_samples, args, state, buffer, b, hp, k_a, ks_t, f_t, phi, rho_s)
+      precision_rows(add, name, s, chunks, n_samples, args, k_a, ks_t, f_t, phi)
 
     rows_w = fit_rows(b, n_samples, t_rows + t_values + t_cross, args.max_seconds)
-    sec, cs, sums = timed(lambda gr, ka, buf, h, ks=ks: kernel.accumulate(ks, gr, ka, buf, b, h), grown, k_a,
-                          with_size(buffer, rows_w), hp, repeats=args.repeats)
+    sec, cs, (sums, _) = timed(lambda gr, ka, buf, h, ks=ks: kernel.accumulate(ks, gr, ka, buf, b, h), grown, k_a,
+                               with_size(buffer, rows_w), hp, repeats=args.repeats)
     add(name, (rows_w, rows_w < n_samples), "accumulate (whole loop over N)",
         model_accumulate(s, ks.target, ks.lstd, rows_w), sec, cs)
 
@@ -461,34 +459,25 @@ def group(n, c, n_samples, args, rows_out, ceil):
         note=dict(fit_nan=bool(metrics["nan"]), fit_jitter=float(metrics["solve_jitter"])))
 
 
-def precision_rows(add, name, ks, s, chunks, n_samples, args, state, buffer, b, hp, k_a, ks_t, f_t, phi, rho_s):
-  """`KernelConfig.cross_precision`: the cross term of one chunk at each precision of
-  --cross-precisions, its largest error against the float64 product of the same float32
-  inputs (relative to its largest entry), and one whole fit with it, whose Q on 1000 buffer
-  states is compared with the fit at "highest" (largest |ΔQ| / largest |Q|)."""
+def precision_rows(add, name, s, chunks, n_samples, args, k_a, ks_t, f_t, phi):
+  """KLSPI's cross term of one chunk at each `jax.lax.Precision` of --cross-precisions
+  (``highest``, ``high``: bf16×3 on a GPU, ``default``: TF32), and its largest error against
+  the float64 product of the same float32 inputs (relative to its largest entry). The
+  library computes it at ``highest`` only (docs/benchmarks.md: the lower ones moved
+  LSTD-Q's Q by 94 % of its range), so the whole fit at another precision is no longer a
+  row here."""
   if not args.cross_precisions:
     return
   greedy_next = ks_t * k_a[:, jnp.argmax(f_t, axis=1)].T
   ref = np.asarray(phi, np.float64).T @ np.asarray(greedy_next, np.float64)
   scale = np.max(np.abs(ref))
-  rows_w = n_samples  # the whole N: these rows are for the GPU, where a fit takes milliseconds
-  probe = buffer.data.obs[:: max(1, n_samples // 1000)][:1000]
-  q = {}
   for p in ["highest", *[v for v in args.cross_precisions.split(",") if v and v != "highest"]]:
-    prec = kernel.CROSS_PRECISIONS[p]
+    prec = jax.lax.Precision[p.upper()]
     product = lambda x, y, prec=prec: jnp.matmul(x.T, y, precision=prec)  # noqa: E731
     sec, cs, out = timed(product, phi, greedy_next, repeats=args.repeats)
     err = float(np.max(np.abs(np.asarray(out, np.float64) - ref)) / scale)
     add(name, n_samples, f"cross term at '{p}': max error {err:.1e} of its largest entry (per chunk ×{chunks})",
         model_cross(s) * chunks, sec * chunks, cs, note=dict(cross_precision=p, cross_max_rel_err=err))
-    ks_p = dataclasses.replace(ks, config=dataclasses.replace(ks.config, cross_precision=p))
-    sec, cs, (new_state, metrics) = timed(lambda st, buf, bt, h, ks=ks_p: kernel.fit(ks, st, buf, bt, h), state,
-                                          buffer, newest(buffer, rows_w, b), hp, repeats=args.repeats)
-    q[p] = np.asarray(kernel.all_preferences(ks_p, new_state, probe, rho_s), np.float64)
-    gap = float(np.max(np.abs(q[p] - q["highest"])) / max(np.max(np.abs(q["highest"])), 1e-30))
-    add(name, n_samples, f"fit, cross term at '{p}': Q differs from 'highest' by {gap:.1e} (max, relative)",
-        model_fit(s, ks.target, ks.lstd, rows_w, jitter_attempts(metrics["solve_jitter"])), sec, cs,
-        note=dict(cross_precision=p, q_rel_gap=gap, fit_nan=bool(metrics["nan"])))
 
 
 def jitter_attempts(jitter) -> int:
@@ -530,8 +519,8 @@ def main(argv=None):
                       "a smaller N than the thesis's is marked * (default 2)")
   p.add_argument("--repeats", type=int, default=3)
   p.add_argument("--cross-precisions", default="",
-                 help="KLSPI's cross term and fit also at these KernelConfig.cross_precision values, with their "
-                      "error (comma list of highest, high, default; e.g. high,default on a GPU; empty: none)")
+                 help="KLSPI's cross term also at these jax.lax.Precision values, with its error (comma list of "
+                      "highest, high, default; e.g. high,default on a GPU; empty: none)")
   p.add_argument("--json", help="write the rows and ceilings here")
   args = p.parse_args(argv)
   device = device_name()

@@ -15,8 +15,8 @@ import pytest
 
 import envs_mjx
 from dpp_jax.buffer import buffer_add
-from dpp_jax.learners import kdpp
-from dpp_jax.learners.kernel import resize_state
+from dpp_jax.learners import KernelExecution, kdpp
+from dpp_jax.learners.kernel_exec import resize_state
 from dpp_jax.presets import thesis_preset
 from dpp_jax.train import loop_init, make_loop
 
@@ -60,7 +60,7 @@ def _compare(bench, learner, fit, env, prev, buffer, batch, hp, *, dict_atol=1e-
   inputs, valid = bench.reference_inputs(prev, buffer, env.spec, hp)
   config = learner.config
   ref = bench.numpy_fit(**inputs, batch_size=int(valid[-batch.action.shape[0]:].sum()), capacity=config.capacity,
-                        prior=config.prior, regularizer=config.regularizer, ridge_centre=config.ridge_centre)
+                        prior=config.prior, regularizer=config.regularizer)
   size = int(new.dictionary.size)
   assert size == ref["points"].shape[0]
   assert int(metrics["dictionary_added"]) == ref["added"]
@@ -80,7 +80,8 @@ def test_numpy_fit_equals_library_fit_on_a_reacher_run(x64, bench):
   env = envs_mjx.make_env("reacher", dof=2, kinematics="analytic")
   preset = thesis_preset(2)
   hp = preset.hparams.as_arrays()
-  learner = kdpp(env.spec, **dict(preset.learner, capacity=64, buckets=0))
+  unbucketed = KernelExecution(buckets=0)
+  learner = kdpp(env.spec, **dict(preset.learner, capacity=64), execution=unbucketed)
   fit, prev, buffer, batch = _last_iteration(learner, env, hp, 3)
   assert float(np.abs(np.asarray(prev.alpha)).max()) > 0  # a non-trivial Ψ_k: the targets exercise eq. 3.17
   _, ref = _compare(bench, learner, fit, env, prev, buffer, batch, hp)
@@ -89,17 +90,6 @@ def test_numpy_fit_equals_library_fit_on_a_reacher_run(x64, bench):
   # The other prior and regulariser, on a dictionary that fills up (capacity = its size + 1,
   # so later candidates are refused): one more compiled fit, same data.
   cap = int(prev.dictionary.size) + 1
-  other = kdpp(env.spec, **dict(preset.learner, capacity=cap, buckets=0, prior="mean", regularizer="sigma2_n"))
+  other = kdpp(env.spec, **dict(preset.learner, capacity=cap, prior="mean", regularizer="sigma2_n"), execution=unbucketed)
   new, ref = _compare(bench, other, jax.jit(other.fit), env, resize_state(prev, cap), buffer, batch, hp)
   assert ref["full"] and int(new.dictionary.size) == cap
-
-  # The proximal ridge (ridge_centre="previous"): λ‖α − α_k‖², with λ = σ²·N large enough
-  # here that the pull towards α_k moves the solution well beyond the tolerance.
-  proximal = kdpp(env.spec, **dict(preset.learner, capacity=64, buckets=0, regularizer="sigma2_n",
-                                   ridge_centre="previous"))
-  new_prox, ref_prox = _compare(bench, proximal, jax.jit(proximal.fit), env, prev, buffer, batch, hp)
-  zero = kdpp(env.spec, **dict(preset.learner, capacity=64, buckets=0, regularizer="sigma2_n"))
-  new_zero, _ = jax.jit(zero.fit)(prev, buffer, batch, hp)
-  size = int(prev.dictionary.size)
-  shift = np.abs(np.asarray(new_prox.alpha) - np.asarray(new_zero.alpha))[:size].max()
-  assert shift > 1e-3 * np.abs(ref_prox["alpha"]).max()

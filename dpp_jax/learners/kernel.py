@@ -459,9 +459,10 @@ def accumulate(ks: KernelSpec, grown: KernelState, k_a, buffer: Buffer, batch: i
 
 
 def gram(ks: KernelSpec, state: KernelState, grown: KernelState, k_a, buffer: Buffer, batch: Transitions,
-         hp: HParams, valid, gram_sums: ex.GramSums):
+         hp: HParams, valid=None, gram_sums: ex.GramSums | None = None):
   """(ΦᵀΦ [C, C], Φᵀ1 [C]) over all reused samples on the grown dictionary
-  (`kernel_exec.gram_and_sum`: updated from the previous iteration's, or recomputed)."""
+  (`kernel_exec.gram_and_sum`: updated from the previous iteration's, or recomputed;
+  `gram_sums`, `accumulate`'s, is needed for the latter)."""
   rho_s, _ = bandwidths(ks, hp)
 
   def phi(obs, action):

@@ -289,7 +289,7 @@ def accumulate_system(phi_fn, num_features: int, buffer: Buffer, chunk: int, tar
       psi = phi - gamma * phi_fn(take(buffer.data.next_obs), take(next_action))
     phi_w = phi * w[:, None]
     return (a_acc + jnp.matmul(phi_w.T, psi, precision=HIGHEST),
-            b_acc + jnp.matmul(t * w, phi, precision=HIGHEST))  # vᵀΦ, not Φᵀv (kernel.accumulate_chunk)
+            b_acc + jnp.matmul(t * w, phi, precision=HIGHEST))  # vᵀΦ, not Φᵀv (kernel.chunk_sums)
 
   num_chunks = (buffer.size + chunk - 1) // chunk
   zero = (jnp.zeros((num_features, num_features), target.dtype), jnp.zeros((num_features,), target.dtype))

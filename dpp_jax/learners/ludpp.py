@@ -266,7 +266,7 @@ def active_weights_from_dual(grid: RBFGrid, active: ActiveSet, block: int, rows,
 
   def body(i, theta):
     phi = _block_features(grid, *rows, index_blocks[i], mask_blocks[i], coef.dtype)
-    return theta.at[i].set(jnp.matmul(coef, phi, precision=HIGHEST))  # vᵀΦ, not Φᵀv (kernel.accumulate_chunk)
+    return theta.at[i].set(jnp.matmul(coef, phi, precision=HIGHEST))  # vᵀΦ, not Φᵀv (kernel.chunk_sums)
 
   theta = jax.lax.fori_loop(0, (active.size + width - 1) // width, body, jnp.zeros((num_blocks, width), coef.dtype))
   return theta.reshape(-1)[:capacity]
