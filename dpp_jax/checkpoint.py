@@ -78,7 +78,7 @@ _ADDED_LEARNER_FIELDS = {  # learner_config.type -> {field: value before it exis
 # gathers the Gram's new columns in windows of another width, chunk_batches sums the samples
 # in chunks of another size, successor_rows reuses a next row's kernel rows).
 _EXECUTION_FIELDS = frozenset({"learner_config.buckets", "learner_config.column_block", "learner_config.gram_window",
-                               "learner_config.chunk_batches", "learner_config.successor_rows"})
+                               "learner_config.chunk_batches", "learner_config.successor_rows", "learner_config.gram"})
 _EXECUTION_PREFIX = "learner_config.execution."  # KernelConfig.execution, a learners.base.ExecutionOptions
 _VALID_PATH = "state.buffer.valid"  # Buffer.valid, the quarantine mask (dpp_jax.buffer)
 _ADDED_METRICS = {  # metric -> its value in the iterations saved before it existed
