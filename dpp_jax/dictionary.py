@@ -24,7 +24,7 @@ Conventions:
   - ``tol`` and ``bandwidth`` (scalar or [d], see `dpp_jax.kernels`) may be traced: a vmap
     over TOL under one capacity gives different sizes per run, held apart by the mask.
     ``tol`` < 0 acts as 0. In floating point a point already in the span has δ ~ eps, not
-    0, so keep TOL well above the δ error (float32: ~1e-5, see Numerics; the thesis uses
+    0, so keep TOL well above the δ error (float32: about 1e-5, see Numerics; the thesis uses
     0.025–1).
 
 How `dictionary_insert` avoids M sequential triangular solves (docs/design_notes.md,
@@ -47,16 +47,17 @@ same, since processing is sequential).
 Under `jax.vmap` (sweeps over TOL, bandwidths, seeds) a plain while loop would `select`
 its whole carry, Z included, after every step; a `custom_vmap` rule instead flattens any
 (nested) vmap into one loop over B insertions whose step writes only the rows it changes,
-and runs until the last of them is done (2–4× faster than the plain batched loop on CPU).
+and runs until the last of them is done: a step costs the rows it changes, not a copy of
+the whole carry.
 
 Numerics: no jitter. The new diagonal √δ is > √TOL, so the factor stays as well
 conditioned as TOL makes it. Kernel matrices here are centered on the dictionary's
 centroid (`dictionary_center`, see `dpp_jax.kernels`); the row k(x_m, X) of an accepted
-point uses the direct formula. Measured in float32 at C = 500 against float64 NumPy
-(cond(K_DD) up to 1e5): the incremental factor is within 1e-5 of the float64 Cholesky of
-the same points, as close as a float32 `jnp.linalg.cholesky` recomputed from scratch, and
-‖LLᵀ − K_DD‖_max ≈ 1e-6; δ of new points is within ~5e-6; the selected points were the
-float64 ones for TOL ≥ 1e-3 (at TOL = 1e-4, cond 2e8, they first differed at the 220th).
+point uses the direct formula. So in float32 the incremental factor is as accurate as a
+Cholesky factor recomputed from scratch, and ALD selects the points a float64 selection
+would while TOL stays well above the rounding error of δ; a TOL near that error lets
+rounding decide admissions (the comparison against float64 NumPy: docs/benchmarks.md,
+"Numbers behind other library choices").
 """
 
 from __future__ import annotations

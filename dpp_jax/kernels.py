@@ -27,16 +27,16 @@ Numerics (a decision, see docs/design_notes.md, "Performance ideas"):
   - Kernel matrices use ‖x‖² + ‖y‖² − 2 x·y on the inputs scaled by 1/ρ, so no [N, M, d]
     tensor is formed. The cross term is a matmul at ``Precision.HIGHEST``: at TF32 (the GPU
     default for float32) x·y carries a relative error of ~1e-3, which the cancellation
-    ‖x‖² + ‖y‖² − 2 x·y turns into an absolute error of ~1e-3·‖x/ρ‖² in the exponent. With
-    TF32 emulated on float32 inputs (d = 16, ρ = 1.5) the largest error in k was 5e-4 for
-    data around the origin and 1.6e-2 for data 3 units off it, against 6e-7 and 1.6e-5 at
-    full precision; the ALD test (eq. 5.8) and the Cholesky factor of K_DD, with
-    cond(K_DD) ~ 1e4–1e5, would not survive the former. The squared distance is clamped at
-    ≥ 0 (rounding can make it slightly negative), so k ≤ 1.
+    ‖x‖² + ‖y‖² − 2 x·y turns into an absolute error of ~1e-3·‖x/ρ‖² in the exponent, growing
+    with the data's distance from the origin; the ALD test (eq. 5.8) and the Cholesky factor
+    of the ill-conditioned K_DD do not survive an error of that size, and full precision
+    keeps it near float32's own (an emulated comparison: docs/benchmarks.md, "Numbers
+    behind other library choices"). The squared distance is clamped at ≥ 0 (rounding can
+    make it slightly negative), so k ≤ 1.
   - The cancellation still costs ~eps·(‖x/ρ‖² + ‖y/ρ‖²) in the exponent even at full
-    precision: for float32 data offset by 3 from the origin (d = 6, ρ = 0.6) ALD scores were
-    off by 7e-5, against 2e-6 for the same data around the origin. ``center`` (a [d] point, optional) is subtracted from both inputs
-    first; distances are translation invariant, so any point near the data only shrinks that
+    precision, so data far from the origin loses ALD accuracy (docs/benchmarks.md, the same
+    section). ``center`` (a [d] point, optional) is subtracted from both inputs first;
+    distances are translation invariant, so any point near the data only shrinks that
     error. `gaussian_kernel_matrix` does not center by default (a center computed from the
     rows would couple them: one NaN row would reach every entry). The dictionary-facing
     functions here and in `dpp_jax.dictionary` center on the (masked) centroid of the

@@ -428,7 +428,7 @@ def chunk_sums(ks: KernelSpec, grown: KernelState, k_a, rho_s, hp: HParams, rows
   y = one_step_targets(ks, f_tm1, rows.action, rows.reward, f_t, hp)
   phi = ks_tm1 * k_a[:, rows.action].T  # [B, C] φ(x_n) = k_s(s_n, D_s)·k_a(a_n, D_a)
   # Sums over samples of a vector times φ are written vᵀΦ: XLA's CPU backend compiles Φᵀv of
-  # a [B, C] Φ to a naive loop over the transpose, an order of magnitude slower.
+  # a [B, C] Φ to a naive loop over the transpose instead of a matrix kernel.
   if ks.lstd:
     greedy = jnp.argmax(f_t, axis=1)  # π_k(s'_n), ties to the lowest index
     phi_next = ks_t * k_a[:, greedy].T

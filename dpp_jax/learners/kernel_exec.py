@@ -249,8 +249,8 @@ def filled_product(p: Plan, rows, weights, size):
 def filled_left_product(p: Plan, lhs, phi, size):
   """[M, C] lhs [M, N] @ phi [N, C] over the column blocks holding the first `size` slots
   (phi is 0 beyond them, and so is the product). A window of new Gram columns is written
-  subᵀΦ this way, not Φᵀsub: XLA's CPU backend runs a product with a transposed operand
-  several times slower."""
+  subᵀΦ this way, not Φᵀsub: XLA's CPU backend does not run a product with a transposed
+  operand at its matrix kernels' speed."""
   if not blocked(p):
     return jnp.matmul(lhs, phi, precision=HIGHEST)
   width = p.block

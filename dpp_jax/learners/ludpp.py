@@ -36,11 +36,12 @@ Conventions:
     part Ψ'_k = θ_k(i_active)ᵀφ' and the rest. ``"active"``, line 7 literally: the targets
     are built from Ψ'_k alone (y = OΨ'_k; π_k greedy for Ψ'_k; r̃ = r). Where the active
     set does not hold an RBF of every action at a state (P_NNS small against the number
-    of actions), M_ηΨ'_k there sees 0 for the missing actions; on LineWorld this reading
-    solved 0/8 seeds at P_NNS = 3 and 5/8 (1/8 over the last three iterations) at
-    P_NNS = 10, against 8/8 for ``"residual"``. ``"residual"`` (default): the
-    active block is fitted, with Ψ''_k fixed, to the target of the whole Ψ_k — a block
-    coordinate step of the same least-squares problem: y = OΨ_k − Ψ''_k(s, a) (LUDPP);
+    of actions), M_ηΨ'_k there sees 0 for the missing actions, so the targets are wrong at
+    every such state, and this reading learns little where P_NNS is small (the LineWorld
+    comparison: docs/benchmarks.md, "Numbers behind other library choices").
+    ``"residual"`` (default): the active block is fitted, with Ψ''_k fixed, to the target
+    of the whole Ψ_k — a block coordinate step of the same least-squares problem:
+    y = OΨ_k − Ψ''_k(s, a) (LUDPP);
     π_k greedy for Ψ_k and r̃ = r − Q''_k(s, a) + γQ''_k(s', π_k(s')) (LULSPI, the LSTD-Q
     fixed point with the inactive part fixed). With ``"cumulative"`` Ψ''_k = 0 and both
     are the same.
