@@ -27,7 +27,7 @@ Conventions:
     0, so keep TOL well above the δ error (float32: about 1e-5, see Numerics; the thesis uses
     0.025–1).
 
-How `dictionary_insert` avoids M sequential triangular solves (docs/design_notes.md,
+How `dictionary_insert` avoids M sequential triangular solves (docs/reference/design_notes.md,
 "Performance ideas"): one batched solve Z = L⁻¹ K(D, X) [C, M] gives every candidate's projection and
 δ_j = 1 − ‖Z[:, j]‖² against the current dictionary. δ only shrinks as D grows, so a
 candidate whose δ is already ≤ TOL is rejected without further work. Accepting candidate m
@@ -56,7 +56,7 @@ centroid (`dictionary_center`, see `dpp_jax.kernels`); the row k(x_m, X) of an a
 point uses the direct formula. So in float32 the incremental factor is as accurate as a
 Cholesky factor recomputed from scratch, and ALD selects the points a float64 selection
 would while TOL stays well above the rounding error of δ; a TOL near that error lets
-rounding decide admissions (the comparison against float64 NumPy: docs/benchmarks.md,
+rounding decide admissions (the comparison against float64 NumPy: docs/reference/performance.md,
 "Numbers behind other library choices").
 """
 

@@ -23,21 +23,20 @@ Conventions:
     are replaced by 0 with `jnp.where`, so garbage (even inf/NaN) in unused rows or weights
     never reaches a result. Without a mask, every row counts.
 
-Numerics (a decision, see docs/design_notes.md, "Performance ideas"):
+Numerics (a decision, see docs/reference/design_notes.md, "Performance ideas"):
   - Kernel matrices use ‖x‖² + ‖y‖² − 2 x·y on the inputs scaled by 1/ρ, so no [N, M, d]
     tensor is formed. The cross term is a matmul at ``Precision.HIGHEST``: at TF32 (the GPU
     default for float32) x·y carries a relative error of ~1e-3, which the cancellation
     ‖x‖² + ‖y‖² − 2 x·y turns into an absolute error of ~1e-3·‖x/ρ‖² in the exponent, growing
     with the data's distance from the origin; the ALD test (eq. 5.8) and the Cholesky factor
     of the ill-conditioned K_DD do not survive an error of that size, and full precision
-    keeps it near float32's own (an emulated comparison: docs/benchmarks.md, "Numbers
-    behind other library choices"). The squared distance is clamped at ≥ 0 (rounding can
-    make it slightly negative), so k ≤ 1.
+    keeps it near float32's own (an emulated comparison: docs/reference/performance.md,
+    "Numbers behind other library choices"). The squared distance is clamped at ≥ 0
+    (rounding can make it slightly negative), so k ≤ 1.
   - The cancellation still costs ~eps·(‖x/ρ‖² + ‖y/ρ‖²) in the exponent even at full
-    precision, so data far from the origin loses ALD accuracy (docs/benchmarks.md, the same
-    section). ``center`` (a [d] point, optional) is subtracted from both inputs first;
-    distances are translation invariant, so any point near the data only shrinks that
-    error. `gaussian_kernel_matrix` does not center by default (a center computed from the
+    precision, so data far from the origin loses ALD accuracy (the same section). ``center``
+    (a [d] point, optional) is subtracted from both inputs first; distances are translation
+    invariant, so any point near the data only shrinks that error. `gaussian_kernel_matrix` does not center by default (a center computed from the
     rows would couple them: one NaN row would reach every entry). The dictionary-facing
     functions here and in `dpp_jax.dictionary` center on the (masked) centroid of the
     dictionary's points: it depends on the dictionary only, so query rows stay independent

@@ -40,7 +40,7 @@ def spd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
 # times the mean diagonal of the used block. Level 0 is the exact system, so a solve that
 # succeeds is bit-for-bit the unjittered one. float32 Cholesky of a Gram matrix whose
 # condition number exceeds ~1/eps (1.2e-7) is not positive definite in rounding; 1e-6 of
-# the mean diagonal bounds the condition number near 1e6 (docs/algorithms.md, "Solves").
+# the mean diagonal bounds the condition number near 1e6 (docs/reference/algorithms.md, "Solves").
 JITTER_LEVELS = (0.0, 1e-6, 1e-5, 1e-4, 1e-3)
 
 

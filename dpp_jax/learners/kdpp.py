@@ -15,7 +15,7 @@ one iteration (`fit`), given the sample-reuse buffer and the iteration's new sam
 Algorithm 6's pseudocode is not in the thesis text; what is written (§5.1.3–5.1.4) fixes
 the dictionary growth and the exploration, and "SADPP with kernel function
 approximation" fixes the rest. The choices it leaves open are options here and are
-discussed in docs/algorithms.md.
+discussed in docs/reference/algorithms.md.
 
 `KDPPConfig` and `KDPPState` are the shared `KernelConfig` and `KernelState` (KLSPI and
 KLSPE use the same ones), kept under these names for existing code.

@@ -73,7 +73,7 @@ From the thesis's text to the code, and what was a choice:
   - Choice: "dpp" with "iterative" (Ψ_{k+1} = Ψ_k + β(ridge(OΨ_k) − Ψ_k)) is allowed
     for completeness of the 2×2; no factory names it and the thesis does not test it.
   - Choices the thesis leaves open for KDPP (ridge form, prior, regulariser, bandwidths)
-    are options here and are discussed in docs/algorithms.md.
+    are options here and are discussed in docs/reference/algorithms.md.
 
 How the steps are computed (the kernel rows in blocks of dictionary slots, the sums over
 the samples in chunks, the next states' rows taken from the next sample, the Gram kept and
@@ -134,7 +134,7 @@ class KernelConfig:
       5.1–5.3 print it ([K + σ²I]⁻¹). The thesis writes both; with σ = 0.1 and N = 25 000
       reused samples they differ by a factor N (λ = 250 against 0.01), which is the
       difference between a fit shrunk to the prior and a near-interpolation
-      (docs/results.md, the reading study).
+      (docs/results/chapter5.md, the reading study).
     execution: how the fit is computed (`kernel_exec.KernelExecution`: column blocks,
       sample chunks, successor rows, the Gram's update, capacity buckets); the same
       result up to float rounding, so checkpoints record it and do not compare it.

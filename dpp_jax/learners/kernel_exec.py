@@ -61,8 +61,8 @@ class KernelExecution(ExecutionOptions):
       window's width whether one entry arrived or many, so a narrow window is cheaper late
       in a run (few new entries) and a wide one early in high dimensions (hundreds of new
       entries, each further window a pass); 32 (default) balances the two on the reacher's
-      presets (docs/benchmarks.md, "Why the kernel learner's execution defaults are what
-      they are").
+      presets (docs/reference/performance.md, "Why the kernel learner's execution defaults
+      are what they are").
     column_block: the kernel rows and the sample sums over them (Ψ at the reused samples,
       the Gram's new rows and columns, LSTD-Q's cross term) are computed in blocks of this
       many dictionary slots, and only over the blocks that hold entries (a dynamic trip
@@ -143,7 +143,7 @@ def backend_defaults(backend: str) -> dict:
   launch per step (and under `vmap` waits for the batch's largest trip count); and a
   chunk's temporaries multiply by the vmapped batch of runs, which one batch keeps small.
 
-  The measurements behind the choice: docs/benchmarks.md, "Why the kernel learner's
+  The measurements behind the choice: docs/reference/performance.md, "Why the kernel learner's
   execution defaults are what they are".
   """
   if backend == "cpu":

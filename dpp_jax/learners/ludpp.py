@@ -38,7 +38,7 @@ Conventions:
     set does not hold an RBF of every action at a state (P_NNS small against the number
     of actions), M_ηΨ'_k there sees 0 for the missing actions, so the targets are wrong at
     every such state, and this reading learns little where P_NNS is small (the LineWorld
-    comparison: docs/benchmarks.md, "Numbers behind other library choices").
+    comparison: docs/reference/performance.md, "Numbers behind other library choices").
     ``"residual"`` (default): the active block is fitted, with Ψ''_k fixed, to the target
     of the whole Ψ_k — a block coordinate step of the same least-squares problem:
     y = OΨ_k − Ψ''_k(s, a) (LUDPP);
