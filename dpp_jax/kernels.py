@@ -36,11 +36,12 @@ Numerics (a decision, see docs/reference/design_notes.md, "Performance ideas"):
   - The cancellation still costs ~eps·(‖x/ρ‖² + ‖y/ρ‖²) in the exponent even at full
     precision, so data far from the origin loses ALD accuracy (the same section). ``center``
     (a [d] point, optional) is subtracted from both inputs first; distances are translation
-    invariant, so any point near the data only shrinks that error. `gaussian_kernel_matrix` does not center by default (a center computed from the
-    rows would couple them: one NaN row would reach every entry). The dictionary-facing
-    functions here and in `dpp_jax.dictionary` center on the (masked) centroid of the
-    dictionary's points: it depends on the dictionary only, so query rows stay independent
-    and unused slots never enter.
+    invariant, so any point near the data only shrinks that error. `gaussian_kernel_matrix`
+    does not center by default (a center computed from the rows would couple them: one NaN
+    row would reach every entry). The dictionary-facing functions here and in
+    `dpp_jax.dictionary` center on the (masked) centroid of the dictionary's points: it
+    depends on the dictionary only, so query rows stay independent and unused slots never
+    enter.
   - The products with the weights in `factorized_preferences*` also run at HIGHEST by
     default (keyword ``precision``): TF32 there costs ~5e-4 relative error per term of Ψ,
     which the soft-max (eq. 5.9) and M_η (eq. 3.15) multiply by η.
