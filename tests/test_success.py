@@ -14,7 +14,7 @@ import pytest
 
 from dpp_jax import success as su
 from dpp_jax.hparams import HParams
-from dpp_jax.learners import kdpp
+from dpp_jax.learners import KernelExecution, kdpp
 from dpp_jax.sweep import make_sweep
 from dpp_jax.train import TrainConfig, make_trainer
 from toy_env import LineWorld
@@ -153,7 +153,7 @@ ENV = LineWorld()
 # chunk_batches=1: the free and the stopped run are two programs, equal per batch up to the
 # first success (tests/test_keep_learned.py). TOL = 0.5: a coarse dictionary, with which
 # some of these 6 runs succeed and then lose it.
-LEARNER = kdpp(ENV.spec, capacity=64, prior="zero", chunk_batches=1)
+LEARNER = kdpp(ENV.spec, capacity=64, prior="zero", execution=KernelExecution(chunk_batches=1))
 HP = HParams(eta=1.0, eta_explore=2.0, gamma=0.9, sigma=0.1, tol=0.5)
 CFG = TrainConfig(iterations=8, rollouts=2, steps=30)
 
