@@ -36,7 +36,8 @@ from dpp_jax.operators import (  # noqa: E402
   scaled_log_sum_exp,
   softmax_policy,
 )
-from dpp_jax.checkpoint import Checkpointer, train_with_checkpoints  # noqa: E402
+from dpp_jax.checkpoint import Checkpointer  # noqa: E402
+from dpp_jax.chunked import train_with_checkpoints  # noqa: E402
 from dpp_jax.host import GymnasiumHostEnv, HostEnv, HostLoopError, HostTrainer, make_host_trainer  # noqa: E402
 from dpp_jax.presets import get_preset  # noqa: E402
 from dpp_jax.sharding import batch_mesh, gather_to_host, run_sharded_sweep, shard_runs  # noqa: E402

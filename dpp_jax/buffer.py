@@ -23,8 +23,7 @@ Design. Zeros as well as a mask: the learners weight rows by 0/1 inside matmuls,
 reach any product and no learner has to special-case the data. A per-row array kept in
 the buffer, rather than a finiteness test at fit time: once zeroed, a row would look like
 a valid sample at the origin, and the buffer is what checkpoints save, so the exclusion
-survives a resume (`dpp_jax.checkpoint` fills `valid` in for checkpoints written before
-it). Runs with all-finite data compute the same values as before (every mask is all
+survives a resume. Runs with all-finite data compute the same values as before (every mask is all
 True), and `newest_rows` and `valid_mean` are written so that XLA compiles the same
 arithmetic too (their docstrings say how). Measured on the CPU against the code before the
 quarantine (the toy line world; all ten learners; single, chunked, host-loop, vmapped

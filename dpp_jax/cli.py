@@ -9,7 +9,10 @@ ETA, and with ``--checkpoint-dir`` the state is saved (orbax; ``--resume`` conti
 the newest good checkpoint, see docs/checkpoints.md). Writes ``OUT/metrics.csv`` (one row
 per run × iteration), ``OUT/learning_curve.png``, and ``OUT/summary.json``. Exits with
 status 3 (and says so) if any run produced NaN/Inf, 2 on bad input or a checkpoint that
-does not match the settings.
+does not match the settings, 4 when a checkpoint or the results cannot be written (a full
+disk, a checkpoint directory removed while the run saves into it; the steps saved before
+stand). One ``dpp-train`` at a time writes an ``--out`` directory: a second one started on
+the same ``--out`` is refused (exit 2) while the first runs.
 
 Everything that can be checked is checked before anything compiles (exit 2, one line
 ``dpp-train: error: ...``): hyperparameters in the run's dtype (float32 unless x64),
@@ -41,6 +44,7 @@ import numpy as np  # noqa: E402
 
 from dpp_jax import checkpoint as ckpt  # noqa: E402
 from dpp_jax import learners as learner_registry  # noqa: E402
+from dpp_jax.chunked import train_with_checkpoints  # noqa: E402
 from dpp_jax.hparams import HParams, check_hparams_shapes  # noqa: E402
 from dpp_jax.learners.base import check_swept_fields  # noqa: E402
 from dpp_jax.presets import default_preset_name, env_preset, library_default_preset, reading_angles  # noqa: E402
@@ -396,7 +400,7 @@ def _train(args, run: _Run, trainer, chunk, checkpointer, meta, resumed):
   else:
     state, history, seconds = resumed.state, resumed.metrics, resumed.seconds
   try:
-    result = ckpt.train_with_checkpoints(
+    result = train_with_checkpoints(
       trainer, state, run.sweep.hparams, T, chunk, checkpointer, progress, meta=meta, metrics=history,
       seconds=seconds, on_nan=args.on_nan, donate=True)
     return result.metrics, result.seconds, None
@@ -482,7 +486,8 @@ def _report(args, run: _Run, summary: dict, stopped) -> int:
 def main(argv=None) -> int:
   """`dpp-train`: check everything, train (resuming from checkpoints), write and report.
 
-  Exit codes: 0 success, 2 invalid arguments (nothing compiled), 3 NaN/Inf in a run."""
+  Exit codes: 0 success, 2 invalid arguments (nothing compiled), 3 NaN/Inf in a run, 4 a
+  checkpoint or the results could not be written."""
   args = build_parser().parse_args(argv)
   # x64 for this call only (a scoped config, not a global switch), from before any array
   # exists: the hyperparameters are checked in the run's dtype.
@@ -496,6 +501,31 @@ def _main(args, argv) -> int:
   except (ValueError, TypeError) as e:
     print(f"dpp-train: error: {e}", file=sys.stderr)
     return 2
+  try:
+    out_lock = _lock_out(args)
+  except (ValueError, ckpt.CheckpointError) as e:
+    print(f"dpp-train: error: {e}", file=sys.stderr)
+    return 2
+  try:
+    return _train_and_report(args, run)
+  finally:
+    out_lock.release()
+
+
+def _lock_out(args) -> ckpt.DirectoryLock:
+  """--out's writer lock, held for the run (one dpp-train per --out), and the output checks
+  again under it: a run that held it until just now has left its metrics.csv."""
+  lock = ckpt.DirectoryLock(args.out, what="--out", role="dpp-train --out")
+  try:
+    _check_outputs(args)
+  except BaseException:
+    lock.release()
+    raise
+  return lock
+
+
+def _train_and_report(args, run: _Run) -> int:
+  """Everything after the checks, with --out locked: train, write the outputs, report."""
   if not args.no_compile_cache:
     try:
       enable_compilation_cache(args.compile_cache)
@@ -512,10 +542,18 @@ def _main(args, argv) -> int:
   _announce(args, run, checkpointer, resumed)
   for step, reason in () if resumed is None else resumed.skipped:
     print(f"dpp-train: warning: skipped damaged checkpoint step {step}: {reason}", file=sys.stderr)
-  metrics, seconds, stopped = _train(args, run, trainer, chunk, checkpointer, meta, resumed)
-  _write_outputs(args, run, metrics, seconds)
+  try:
+    metrics, seconds, stopped = _train(args, run, trainer, chunk, checkpointer, meta, resumed)
+  except ckpt.CheckpointError as e:  # a full disk, the directory removed: the steps saved before stand
+    print(f"dpp-train: error: {e}", file=sys.stderr)
+    return 4
   summary = _summary(args, run, metrics, seconds, checkpointer, resumed)
-  write_json(os.path.join(args.out, "summary.json"), summary)
+  try:
+    _write_outputs(args, run, metrics, seconds)
+    write_json(os.path.join(args.out, "summary.json"), summary)
+  except OSError as e:
+    print(f"dpp-train: error: cannot write the results in --out {args.out}: {e.strerror or e}", file=sys.stderr)
+    return 4
   return _report(args, run, summary, stopped)
 
 

@@ -1,7 +1,7 @@
 """Progress reporting between the compiled chunks of a run (host side).
 
 `train_with_checkpoints(..., callback=...)` calls a callback with a
-`checkpoint.ProgressInfo` after every chunk; nothing here runs inside jit. Two ready-made
+`chunked.ProgressInfo` after every chunk; nothing here runs inside jit. Two ready-made
 callbacks:
 
   ProgressBar(total, initial)   a tqdm bar: iterations done, elapsed / ETA, and the

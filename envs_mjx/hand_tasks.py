@@ -6,7 +6,7 @@ Tasks: ``finger`` (`envs_mjx.Finger`, thesis §4.3.3) and ``cap`` (`envs_mjx.Bot
   task_env(task, touch)          the task's env with its default constants
   cap_params(env, r, t)          the cap's params with reward_scale r and touch_scale t
   task_of(env_name)              "finger" / "cap" / None for an `EnvSpec.name`
-  env_from_meta(meta)            (env, params) of a saved run (`dpp_jax.policy_io.restore_policy`)
+  env_from_meta(meta)            (env, params) of a saved run (`dpp_jax.checkpoint.restore_policy`)
 """
 
 from __future__ import annotations

@@ -46,9 +46,10 @@ import numpy as np
 
 from dpp_jax import checkpoint as ckpt
 from dpp_jax import features
+from dpp_jax.checkpoint import restore_policy
+from dpp_jax.chunked import train_with_checkpoints
 from dpp_jax.evaluation import Episode, record_episode
 from dpp_jax.hparams import HParams
-from dpp_jax.policy_io import restore_policy
 from dpp_jax.sweep import make_sweep, select_run
 from dpp_jax.train import TrainConfig, make_trainer
 from envs_mjx import hand_tasks
@@ -206,7 +207,7 @@ def train_quick(task: str, env, *, iterations: int, rollouts: int, seed: int, ca
 
   With `save_dir` the final state is saved there as a `Checkpointer` step (so a later
   `checkpoint_policy` of save_dir renders the same policy without training); its meta's
-  extra holds `seed` and `source`. `progress` gets a `dpp_jax.checkpoint.ProgressInfo`
+  extra holds `seed` and `source`. `progress` gets a `dpp_jax.chunked.ProgressInfo`
   after every iteration.
   """
   learner, hparams = quick_learner(task, env, capacity=capacity, nearest=nearest, rollouts=rollouts)
@@ -221,7 +222,7 @@ def train_quick(task: str, env, *, iterations: int, rollouts: int, seed: int, ca
   t0 = time.perf_counter()
   try:
     state = jax.jit(trainer.init)(key, hp)
-    result = ckpt.train_with_checkpoints(trainer, state, hp, iterations, 1, checkpointer, progress, meta=meta,
+    result = train_with_checkpoints(trainer, state, hp, iterations, 1, checkpointer, progress, meta=meta,
                                          on_nan="continue")
   finally:
     if checkpointer is not None:
@@ -243,7 +244,7 @@ def curves(metrics: dict) -> dict:
 
 def checkpoint_policy(task: str, directory: str, *, step: int | None = None, run: int = 0):
   """(env, greedy RenderPolicy) of run `run` of the checkpoint in `directory` (newest step
-  default), restored by `dpp_jax.policy_io.restore_policy` with the task's env
+  default), restored by `dpp_jax.checkpoint.restore_policy` with the task's env
   (`hand_tasks.env_from_meta`; opened read only, so a run still saving can be read).
 
   Raises:

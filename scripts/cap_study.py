@@ -46,12 +46,12 @@ Reported per variant (`<out>/cap_study.json`, a table on stdout):
 Figures: `fig5_10_learning.png`, `fig5_10_dictionary.png`, `fig5_11_tsne.png`.
 
 Saved policies. Repetition 0's final `TrainState` of each variant is a
-`dpp_jax.policy_io` policy (a `dpp_jax.checkpoint` directory) in `<out>/policy_touch` and
+`dpp_jax.checkpoint` policy (a `Checkpointer` directory) in `<out>/policy_touch` and
 `<out>/policy_notouch` (step = T; its meta is `run_meta(env, learner, config, hparams,
 **extra)` with extra = variant, touch, seed, reward_scale, touch_scale). To replay the
 learned policy:
 
-    from dpp_jax.policy_io import restore_policy
+    from dpp_jax.checkpoint import restore_policy
     from dpp_jax.studies.cap import greedy_rollout
     from envs_mjx.hand_tasks import env_from_meta
     policy = restore_policy("docs/results/hand/cap/policy_touch", env_from_meta)

@@ -58,10 +58,10 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from dpp_jax import features  # noqa: E402
+from dpp_jax.checkpoint import save_policy  # noqa: E402
 from dpp_jax.hparams import HParams  # noqa: E402
 from dpp_jax.learners.linear import sadpp  # noqa: E402
 from dpp_jax.learners.ludpp import ludpp  # noqa: E402
-from dpp_jax.policy_io import save_policy  # noqa: E402
 from dpp_jax.rbf_learners import with_random_init  # noqa: E402
 from dpp_jax.results import device_name  # noqa: E402
 from dpp_jax.studies import finger  # noqa: E402

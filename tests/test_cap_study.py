@@ -5,7 +5,7 @@ One module-scoped run of the script's ``main([--small, --out tmp])`` (both varia
 reps × 2 iterations × 2 rollouts × 8 steps; ~70 s on this 2-core CPU, almost all of it
 tracing and compiling the two MJX programs), then checks of what it wrote: the JSON rows
 and their curve shapes, the dictionary sizes, the figures, and the saved policies restored
-through `dpp_jax.policy_io.restore_policy` with `envs_mjx.hand_tasks.env_from_meta` (the
+through `dpp_jax.checkpoint.restore_policy` with `envs_mjx.hand_tasks.env_from_meta` (the
 recipe of the script's docstring) and rolled out by `dpp_jax.studies.cap.greedy_rollout`.
 The t-SNE step needs scikit-learn (the ``test`` extra has it); without it the run skips
 the map and so do its checks.
@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dpp_jax.policy_io import restore_policy
+from dpp_jax.checkpoint import restore_policy
 from dpp_jax.studies.cap import greedy_rollout
 from envs_mjx.hand_tasks import env_from_meta
 

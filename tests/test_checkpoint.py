@@ -1,6 +1,7 @@
 """Checkpoints: bit-identical resume, crash safety under SIGKILL, clear errors, NaN guard."""
 
 import asyncio
+import dataclasses
 import functools
 import glob
 import os
@@ -12,6 +13,7 @@ import subprocess
 import sys
 import textwrap
 import time
+import types
 
 import jax
 import jax.numpy as jnp
@@ -20,8 +22,10 @@ import orbax.checkpoint as ocp
 import pytest
 
 from dpp_jax import checkpoint as ck
+from dpp_jax.chunked import train_with_checkpoints
 from dpp_jax.hparams import HParams
 from dpp_jax.learners import kdpp
+from dpp_jax.learners.base import ExecutionOptions
 from dpp_jax.progress import LinePrinter, ProgressBar
 from dpp_jax.sweep import make_sweep
 from dpp_jax.train import TrainConfig, make_trainer
@@ -64,7 +68,7 @@ def saved(tmp_path_factory):
   seen = []
   # The tests' promotion rules (conftest) are part of jit's cache key: compile under them once.
   with jax.numpy_dtype_promotion("strict"), jax.numpy_rank_promotion("raise"):
-    result = ck.train_with_checkpoints(TRAINER, _init(), SWEEP.hparams, 10, 5, ck.Checkpointer(directory, max_to_keep=3),
+    result = train_with_checkpoints(TRAINER, _init(), SWEEP.hparams, 10, 5, ck.Checkpointer(directory, max_to_keep=3),
                                        callback=seen.append, meta=META)
   return directory, result, seen
 
@@ -79,7 +83,7 @@ def test_ten_straight_equals_five_save_restore_five(saved, tmp_path):
   _, _, seen = saved
   straight_state, straight_metrics = jax.jit(jax.vmap(lambda s, h: TRAINER.run(s, h, 10)))(_init(), SWEEP.hparams)
   directory = tmp_path / "ckpt"
-  ck.train_with_checkpoints(TRAINER, _init(), SWEEP.hparams, 5, 5, ck.Checkpointer(directory), meta=META)
+  train_with_checkpoints(TRAINER, _init(), SWEEP.hparams, 5, 5, ck.Checkpointer(directory), meta=META)
   # Fresh objects: a new Checkpointer, a new abstract target, a freshly built meta.
   fresh = ck.Checkpointer(directory)
   meta = ck.run_meta(LineWorld(), kdpp(LineWorld().spec, capacity=16), TrainConfig(iterations=10, rollouts=2, steps=8),
@@ -87,7 +91,7 @@ def test_ten_straight_equals_five_save_restore_five(saved, tmp_path):
   restored = fresh.restore(_target(), meta)
   assert restored.step == 5 and restored.skipped == ()
   assert all(v.shape == (2, 5) for v in restored.metrics.values())
-  result = ck.train_with_checkpoints(TRAINER, restored.state, SWEEP.hparams, 10, 5, fresh, meta=meta,
+  result = train_with_checkpoints(TRAINER, restored.state, SWEEP.hparams, 10, 5, fresh, meta=meta,
                                      metrics=restored.metrics, seconds=restored.seconds)
   _assert_trees_equal(straight_state, result.state)
   assert set(result.metrics) == set(straight_metrics)
@@ -103,7 +107,7 @@ def test_ten_straight_equals_five_save_restore_five(saved, tmp_path):
 
 def test_max_to_keep_and_no_leftovers(tmp_path):
   directory = tmp_path / "ckpt"
-  ck.train_with_checkpoints(TRAINER, _init(), SWEEP.hparams, 10, 5, ck.Checkpointer(directory, max_to_keep=1), meta=META)
+  train_with_checkpoints(TRAINER, _init(), SWEEP.hparams, 10, 5, ck.Checkpointer(directory, max_to_keep=1), meta=META)
   assert ck.Checkpointer(directory).all_steps() == [10]
   assert sorted(p for p in os.listdir(directory) if not p.startswith("_") and p != ".lock") == ["10"]  # no .trash, no tmp
 
@@ -131,90 +135,106 @@ def test_a_different_static_config_or_algorithm_is_refused_naming_the_field(save
   assert c.all_steps() == [5, 10]  # nothing was moved or deleted
 
 
-V0 = os.path.join(TESTS, "data", "checkpoint_v0")
-V0_CFG = TrainConfig(iterations=4, rollouts=2, steps=8)
-# chunk_batches=1: the sums over the samples in one batch per chunk, the order of the code that
-# wrote the checkpoint, so that the run from the start differs from it by float rounding only.
-V0_LEARNER = kdpp(ENV.spec, capacity=16, chunk_batches=1)
-V0_TRAINER = make_trainer(ENV, V0_LEARNER, V0_CFG)
+@dataclasses.dataclass(frozen=True)
+class _ToyExecution(ExecutionOptions):
+  block: int = 8
+  window: int = 32
 
 
-def test_a_checkpoint_of_an_older_version_restores_and_continues_exactly(tmp_path):
-  """tests/data/checkpoint_v0 (tests/data/make_checkpoint_v0.py): step 2 of a 2-run kdpp
-  sweep written by the code of commit 7851580^, before HParams.learning_rate, the keeping
-  options, KernelConfig.regularizer, the invalid_hparams / solve_jitter metrics and the
-  buffer's quarantine mask. It restores with today's meta (the missing fields read as the
-  values the older code had), its buffer's `valid` is `row < size`, and continued to 4
-  iterations it equals today's code continuing the restored state (bit-exact) and a run
-  from the start (to float rounding: the saved part was computed on another CPU)."""
+@dataclasses.dataclass(frozen=True)
+class _ToyPlain:  # the same fields, but not an ExecutionOptions: compared
+  block: int = 8
+
+
+@dataclasses.dataclass(frozen=True)
+class _ToyInner:
+  ridge: float = 0.1
+  schedule: _ToyExecution = _ToyExecution()
+
+
+@dataclasses.dataclass(frozen=True)
+class _ToyConfig:
+  capacity: int = 16
+  run: _ToyExecution = _ToyExecution()
+  inner: _ToyInner = _ToyInner()
+  plain: _ToyPlain = _ToyPlain()
+
+
+def _toy_meta(config):
+  return ck.run_meta(ENV, types.SimpleNamespace(name="toy", config=config), CFG, HP.as_arrays())
+
+
+def test_execution_options_are_recorded_and_skipped_by_type():
+  """A learner-config field whose value is an ExecutionOptions (at any depth) is saved in
+  the meta and listed in ``execution``, and the resume comparison skips it; a field of the
+  same shape that is not one, and every algorithm field, is still compared."""
+  meta = _toy_meta(_ToyConfig())
+  assert meta["execution"] == ["learner_config.inner.schedule", "learner_config.run"]
+  assert meta["learner_config"]["run"] == {"block": 8, "window": 32}  # recorded as it ran
+  other = _ToyConfig(run=_ToyExecution(block=4, window=16), inner=_ToyInner(schedule=_ToyExecution(window=1)))
+  assert ck.meta_differences(meta, _toy_meta(other)) == []
+  assert ck.meta_differences(meta, _toy_meta(_ToyConfig(capacity=32))) == ["learner_config.capacity: saved 16, now 32"]
+  assert ck.meta_differences(meta, _toy_meta(_ToyConfig(inner=_ToyInner(ridge=0.2)))) == [
+    "learner_config.inner.ridge: saved 0.1, now 0.2"]
+  assert ck.meta_differences(meta, _toy_meta(_ToyConfig(plain=_ToyPlain(block=4)))) == [
+    "learner_config.plain.block: saved 8, now 4"]
+  # Either side's list counts: a checkpoint whose execution settings the current config
+  # has since gathered in an ExecutionOptions value (or the other way round) still resumes.
+  assert ck.meta_differences({**meta, "execution": []}, _toy_meta(other)) == []
+  assert ck.meta_differences(_toy_meta(other), {**meta, "execution": []}) == []
+
+
+V0 = os.path.join(TESTS, "data", "checkpoint_v0")  # format dpp_jax.checkpoint/1 (tests/data/make_checkpoint_v0.py)
+V0_ERROR = (r"checkpoint .*/2 is of format dpp_jax\.checkpoint/1, expected dpp_jax\.checkpoint/2: checkpoints written "
+            r"by dpp_jax 0\.1 before this format are not read \(retrain, or resume with the commit that wrote it\)$")
+
+
+def test_a_checkpoint_of_an_earlier_format_is_refused_in_one_line(tmp_path):
+  """tests/data/checkpoint_v0, a real checkpoint of format 1 (written by the code of commit
+  7851580^): `restore` and `read_meta` refuse it with one line saying what was found and
+  what is expected, never as damage (fallback does not pass over it or move it), and a
+  writer leaves it as it is."""
   directory = tmp_path / "v0"
   shutil.copytree(V0, directory)
-  meta = ck.run_meta(ENV, V0_LEARNER, V0_CFG, SWEEP.host_hparams, seeds=[0, 1])
-  target = ck.abstract_state(V0_TRAINER, SWEEP.keys, SWEEP.hparams, batched=True)
+  cfg = TrainConfig(iterations=4, rollouts=2, steps=8)
+  trainer = make_trainer(ENV, LEARNER, cfg)
+  meta = ck.run_meta(ENV, LEARNER, cfg, SWEEP.host_hparams, seeds=[0, 1])
+  target = ck.abstract_state(trainer, SWEEP.keys, SWEEP.hparams, batched=True)
   with ck.Checkpointer(directory) as c:
-    saved = c.read_meta()
-    assert "learning_rate" not in saved["hparams"] and "keep_best" not in saved["train_config"]
-    assert "regularizer" not in saved["learner_config"]  # really an older checkpoint
-    other = ck.run_meta(ENV, V0_LEARNER, V0_CFG, make_sweep(HP._replace(learning_rate=0.01), seeds=[0, 1]).host_hparams,
-                        seeds=[0, 1])
-    with pytest.raises(ck.CheckpointMismatchError, match=r"hparams.learning_rate: saved \[0.001, 0.001\], now "
-                                                         r"\[0.01, 0.01\] \(not in this older checkpoint"):
-      c.restore(target, other)  # the filled-in default is compared like a saved value
-    restored = c.restore(target, meta)
-    assert restored.step == 2 and "quarantined" not in restored.metrics
-    valid = np.asarray(restored.state.buffer.valid)
-    assert valid.shape == (2, V0_CFG.buffer_capacity) and valid.dtype == bool
-    np.testing.assert_array_equal(valid, np.arange(V0_CFG.buffer_capacity)[None] < np.asarray(restored.state.buffer.size)[:, None])
-    assert restored.state.best is None and restored.state.held is None
-    result = ck.train_with_checkpoints(V0_TRAINER, restored.state, SWEEP.hparams, 4, 2, c, meta=meta,
-                                       metrics=restored.metrics, seconds=restored.seconds)
-    again = c.restore(target, meta)  # the new step is today's format
-    assert again.step == 4 and again.metrics["quarantined"].shape == (2, 4)
-  # Continued by today's code: bit-exact against the same continuation without a checkpointer.
-  # Against a run from the start only to float rounding: the saved iterations were computed
-  # on another CPU, whose vector width rounds the factor's last bits differently.
-  plain = ck.train_with_checkpoints(V0_TRAINER, restored.state, SWEEP.hparams, 4, 2, metrics=restored.metrics)
-  _assert_trees_equal(result.state, plain.state)
-  straight = ck.train_with_checkpoints(V0_TRAINER, _init(V0_TRAINER), SWEEP.hparams, 4, 2)
-  for x, y in zip(jax.tree.leaves(result.state), jax.tree.leaves(straight.state)):
-    np.testing.assert_allclose(np.asarray(x, float), np.asarray(y, float), rtol=1e-4, atol=1e-5)
-  assert set(result.metrics) == set(straight.metrics)
-  for name, want in straight.metrics.items():
-    got = result.metrics[name]
-    np.testing.assert_array_equal(got[:, 2:], plain.metrics[name][:, 2:], err_msg=name)
-    np.testing.assert_allclose(got[:, 2:], want[:, 2:], rtol=1e-4, atol=1e-5, err_msg=name)
-  old = {name: result.metrics[name][:, :2] for name in ("quarantined", "invalid_hparams", "solve_jitter")}
-  assert not old["quarantined"].any() and not old["invalid_hparams"].any() and np.isnan(old["solve_jitter"]).all()
-  # The saved iterations came from another program on another CPU: equal to float32 rounding
-  # (~10 ulp of a Bellman error; the tests compile at LLVM -O1, the saved part was -O2).
-  for name in ("test_reward", "dictionary_size", "nan", "bellman_error", "explore_reward"):
-    np.testing.assert_allclose(result.metrics[name][:, :2], straight.metrics[name][:, :2], rtol=1e-5, err_msg=name)
+    assert c.all_steps() == [2]
+    for fallback in (False, True):
+      with pytest.raises(ck.CheckpointFormatError, match=V0_ERROR) as err:
+        c.restore(target, meta, fallback=fallback)
+      assert "\n" not in str(err.value) and not isinstance(err.value, ck.CheckpointCorruptError)
+    with pytest.raises(ck.CheckpointFormatError, match=V0_ERROR):
+      c.read_meta()
+    assert c.all_steps() == [2] and not (directory / ".corrupt").exists()
 
 
-def test_an_older_buffer_holding_nan_is_quarantined_on_restore(tmp_path):
-  """The older code stored a NaN reward as it came. A state saved in that layout (a
-  `Buffer` without `valid`, written here through a stand-in NamedTuple) restores with the
-  row quarantined: `valid` False and its values zeroed, as `buffer_add` does now."""
-  from typing import Any, NamedTuple
+def test_the_format_is_checked_after_the_manifest_crc(saved, tmp_path):
+  """Format 2 is written; a manifest naming format 1 under a matching CRC-32 (format 1's
+  later steps had one) is an earlier format, one naming it under a CRC-32 that no longer
+  matches is damage, and a format-2 manifest without its CRC-32 is damage too."""
+  import json
 
-  class OldBuffer(NamedTuple):
-    data: Any
-    size: Any
+  from dpp_jax.checkpoint.manifest import json_crc
 
-  state = _init()
-  reward = state.buffer.data.reward.at[1, 3].set(jnp.nan)
-  size = jnp.full((2,), 5, jnp.int32)
-  old = state._replace(buffer=OldBuffer(state.buffer.data._replace(reward=reward), size), iteration=jnp.zeros((2,), jnp.int32))
-  with ck.Checkpointer(tmp_path / "old") as c:
-    c.save(0, old, {}, META)
-    restored = c.restore(_target(), META)
-  valid = np.asarray(restored.state.buffer.valid)
-  want = np.arange(CFG.buffer_capacity)[None] < 5
-  want = np.broadcast_to(want, valid.shape).copy()
-  want[1, 3] = False
-  np.testing.assert_array_equal(valid, want)
-  assert np.isfinite(np.asarray(restored.state.buffer.data.reward)).all()
-  assert float(restored.state.buffer.data.reward[1, 3]) == 0.0
+  directory = _copy(saved[0], tmp_path)
+  manifest_file = directory / "10" / "manifest" / "metadata"
+  manifest = json.loads(manifest_file.read_text())
+  assert manifest["format"] == ck.FORMAT == "dpp_jax.checkpoint/2" and META["format"] == ck.FORMAT
+  rest = {k: v for k, v in manifest.items() if k != "manifest_crc32"}
+  with ck.Checkpointer(directory) as c:
+    manifest_file.write_text(json.dumps({**rest, "format": "dpp_jax.checkpoint/1",
+                                         "manifest_crc32": json_crc({**rest, "format": "dpp_jax.checkpoint/1"})}))
+    with pytest.raises(ck.CheckpointFormatError, match="is of format dpp_jax.checkpoint/1, expected"):
+      c.read_meta(10)
+    manifest_file.write_text(json.dumps({**manifest, "format": "dpp_jax.checkpoint/1"}))
+    with pytest.raises(ck.CheckpointCorruptError, match="10: manifest does not match its CRC-32"):
+      c.read_meta(10)
+    manifest_file.write_text(json.dumps(rest))
+    with pytest.raises(ck.CheckpointCorruptError, match="10: manifest does not match its CRC-32"):
+      c.read_meta(10)
 
 
 def test_more_iterations_pads_the_buffer(saved, tmp_path):
@@ -252,7 +272,7 @@ def test_truncated_array_file_fails_clearly_and_fallback_uses_the_previous_step(
   _assert_trees_equal(seen[0].state, restored.state)
   assert c.all_steps() == [5] and len(os.listdir(directory / ".corrupt")) == 1
   # The run goes on from step 5 and writes a good step 10 again, equal to the original.
-  again = ck.train_with_checkpoints(TRAINER, restored.state, SWEEP.hparams, 10, 5, c, meta=META,
+  again = train_with_checkpoints(TRAINER, restored.state, SWEEP.hparams, 10, 5, c, meta=META,
                                     metrics=restored.metrics, seconds=restored.seconds)
   _assert_trees_equal(result.state, again.state)
   assert c.all_steps() == [5, 10]
@@ -317,7 +337,7 @@ def test_nan_flag_stops_the_run_and_the_last_good_checkpoint_stays(tmp_path):
   init = jax.jit(trainer.init)
   c = ck.Checkpointer(tmp_path / "stop")
   with pytest.raises(ck.NonFiniteError, match="nan flag rose in run") as err:
-    ck.train_with_checkpoints(trainer, init(key, hp), hp, 10, 1, c, meta=meta)
+    train_with_checkpoints(trainer, init(key, hp), hp, 10, 1, c, meta=meta)
   e = err.value
   assert e.iteration >= 1, "the toy must stay finite for a while for this test to mean something"
   assert e.last_saved_step == e.iteration == c.latest_step()  # the flagged chunk was not saved
@@ -327,7 +347,7 @@ def test_nan_flag_stops_the_run_and_the_last_good_checkpoint_stays(tmp_path):
   assert np.shape(restored.state.iteration) == ()
   # on_nan="continue": the learner kept finite weights, so saving goes on and the flag is in the saved metrics.
   c2 = ck.Checkpointer(tmp_path / "continue")
-  ck.train_with_checkpoints(trainer, init(key, hp), hp, 10, 1, c2, meta=meta, on_nan="continue")
+  train_with_checkpoints(trainer, init(key, hp), hp, 10, 1, c2, meta=meta, on_nan="continue")
   restored = c2.restore(ck.abstract_state(trainer, key, hp), meta)
   assert restored.step == 10 and restored.metrics["nan"].any()
   assert np.isfinite(np.asarray(restored.state.learner_state.alpha)).all()
@@ -358,6 +378,7 @@ WORKER = textwrap.dedent("""
   sys.path.insert(0, {tests!r})
   import jax
   from dpp_jax import checkpoint as ck
+  from dpp_jax.chunked import train_with_checkpoints
   from dpp_jax.hparams import HParams
   from dpp_jax.learners import kdpp
   from dpp_jax.sweep import make_sweep
@@ -377,7 +398,7 @@ WORKER = textwrap.dedent("""
     import numpy as np
     steps = c.all_steps()
     reference = {{}}
-    ck.train_with_checkpoints(trainer, jax.jit(jax.vmap(trainer.init))(sweep.keys, sweep.hparams), sweep.hparams,
+    train_with_checkpoints(trainer, jax.jit(jax.vmap(trainer.init))(sweep.keys, sweep.hparams), sweep.hparams,
                               steps[-1], 1, callback=lambda info: reference.__setitem__(info.iteration, info))
     for step in steps:
       r = c.restore(target, meta, step=step)
@@ -426,7 +447,7 @@ WORKER = textwrap.dedent("""
       return delete(self, step)
     deleter.StandardCheckpointDeleter.delete = dying_delete
 
-  ck.train_with_checkpoints(trainer, state, sweep.hparams, {total}, 1, c, meta=meta, metrics=metrics, seconds=seconds,
+  train_with_checkpoints(trainer, state, sweep.hparams, {total}, 1, c, meta=meta, metrics=metrics, seconds=seconds,
                             callback=lambda info: print("saved", info.iteration, flush=True))
 """)
 
@@ -565,6 +586,7 @@ LIVE = textwrap.dedent("""
   sys.path.insert(0, {tests!r})
   import jax
   from dpp_jax import checkpoint as ck
+  from dpp_jax.chunked import train_with_checkpoints
   from dpp_jax.hparams import HParams
   from dpp_jax.learners import kdpp
   from dpp_jax.sweep import make_sweep
@@ -590,7 +612,7 @@ LIVE = textwrap.dedent("""
   temporary.finalize = paused_finalize
   c = ck.Checkpointer(directory, max_to_keep=5)
   state = jax.jit(jax.vmap(trainer.init))(sweep.keys, sweep.hparams)
-  ck.train_with_checkpoints(trainer, state, sweep.hparams, 4, 1, c, meta=meta,
+  train_with_checkpoints(trainer, state, sweep.hparams, 4, 1, c, meta=meta,
                             callback=lambda info: print("saved", info.iteration, flush=True))
   c.close()
   print("done", flush=True)

@@ -16,6 +16,7 @@ import pytest
 from dpp_jax import checkpoint as ck
 from dpp_jax import tabular
 from dpp_jax.buffer import Transitions, buffer_add, buffer_init
+from dpp_jax.chunked import train_with_checkpoints
 from dpp_jax.env import EnvSpec
 from dpp_jax.hparams import HParams
 from dpp_jax.learners import LEARNERS, deep_dpp, deep_fqi
@@ -205,7 +206,7 @@ def test_checkpoint_resume_is_bit_exact_with_the_optimiser_state(tmp_path):
   straight, straight_metrics = jax.jit(jax.vmap(lambda s, h: trainer.run(s, h, 6)))(init(sweep.keys, sweep.hparams),
                                                                                     sweep.hparams)
   directory = tmp_path / "ckpt"
-  ck.train_with_checkpoints(trainer, init(sweep.keys, sweep.hparams), sweep.hparams, 3, 3, ck.Checkpointer(directory),
+  train_with_checkpoints(trainer, init(sweep.keys, sweep.hparams), sweep.hparams, 3, 3, ck.Checkpointer(directory),
                             meta=meta)
   fresh = ck.Checkpointer(directory)
   target = ck.abstract_state(trainer, sweep.keys, sweep.hparams, batched=True)
@@ -213,7 +214,7 @@ def test_checkpoint_resume_is_bit_exact_with_the_optimiser_state(tmp_path):
                                                LINE_CFG, sweep.host_hparams, seeds=[0, 1]))
   assert restored.step == 3
   assert int(restored.state.learner_state.opt_state.count[0]) == 3 * 20  # Adam's count came back
-  result = ck.train_with_checkpoints(trainer, restored.state, sweep.hparams, 6, 3, fresh, meta=meta,
+  result = train_with_checkpoints(trainer, restored.state, sweep.hparams, 6, 3, fresh, meta=meta,
                                      metrics=restored.metrics, seconds=restored.seconds)
   _assert_trees_equal(straight, result.state)
   for name, value in straight_metrics.items():

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from dpp_jax import checkpoint as ck
+from dpp_jax.chunked import train_with_checkpoints
 from dpp_jax.hparams import HParams
 from dpp_jax.learners import kdpp
 from dpp_jax.sweep import make_sweep
@@ -99,11 +100,11 @@ def test_both_options_resume_from_a_checkpoint_bit_exactly(tmp_path):
   meta = ck.run_meta(ENV, LEARNER, cfg, sweep.host_hparams, seeds=[0, 1])
   init = jax.jit(jax.vmap(trainer.init))(sweep.keys, sweep.hparams)
   straight, straight_metrics = jax.jit(jax.vmap(lambda s, h: trainer.run(s, h, 10)))(init, sweep.hparams)
-  ck.train_with_checkpoints(trainer, init, sweep.hparams, 5, 5, ck.Checkpointer(tmp_path / "ck"), meta=meta)
+  train_with_checkpoints(trainer, init, sweep.hparams, 5, 5, ck.Checkpointer(tmp_path / "ck"), meta=meta)
   fresh = ck.Checkpointer(tmp_path / "ck")
   restored = fresh.restore(ck.abstract_state(trainer, sweep.keys, sweep.hparams, batched=True), meta)
   assert restored.step == 5
-  result = ck.train_with_checkpoints(trainer, restored.state, sweep.hparams, 10, 5, fresh, meta=meta,
+  result = train_with_checkpoints(trainer, restored.state, sweep.hparams, 10, 5, fresh, meta=meta,
                                      metrics=restored.metrics, seconds=restored.seconds)
   for a, b in zip(jax.tree.leaves(straight), jax.tree.leaves(result.state)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -21,6 +21,7 @@ import pytest
 from dpp_jax import checkpoint as ck
 from dpp_jax.buffer import (Buffer, Transitions, batch_valid_mask, buffer_add, buffer_init, buffer_replace,
                             buffer_valid_mask, masked_mean, newest_rows)
+from dpp_jax.chunked import train_with_checkpoints
 from dpp_jax.evaluation import make_replay_fits
 from dpp_jax.features import rbf_grid
 from dpp_jax.hparams import HParams
@@ -260,13 +261,13 @@ def test_a_run_with_a_quarantined_sample_resumes_exactly(tmp_path):
   key, hp = jax.random.PRNGKey(0), HP.as_arrays()
   meta = ck.run_meta(ENV, learner, CFG, hp)
   init = jax.jit(trainer.init)(key, hp)
-  straight = ck.train_with_checkpoints(trainer, init, hp, 6, 3)
+  straight = train_with_checkpoints(trainer, init, hp, 6, 3)
   with ck.Checkpointer(tmp_path / "run") as c:
-    ck.train_with_checkpoints(trainer, init, hp, 3, 3, c, meta=meta)
+    train_with_checkpoints(trainer, init, hp, 3, 3, c, meta=meta)
   with ck.Checkpointer(tmp_path / "run") as c:
     restored = c.restore(ck.abstract_state(trainer, key, hp), meta)
     assert not bool(np.asarray(restored.state.buffer.valid)[N + BAD_ROW])
-    resumed = ck.train_with_checkpoints(trainer, restored.state, hp, 6, 3, c, meta=meta, metrics=restored.metrics,
+    resumed = train_with_checkpoints(trainer, restored.state, hp, 6, 3, c, meta=meta, metrics=restored.metrics,
                                         seconds=restored.seconds)
   for a, b in zip(jax.tree.leaves(resumed.state), jax.tree.leaves(straight.state)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -15,6 +15,7 @@ import pytest
 
 from dpp_jax import checkpoint as ck
 from dpp_jax import cli
+from dpp_jax.chunked import train_with_checkpoints
 from dpp_jax.hparams import (
   HParams, check_hparams_shapes, hparams_violations, raise_for_violations, validate_hparams, violation_fields)
 from dpp_jax.learners import kdpp
@@ -138,7 +139,7 @@ def test_train_with_checkpoints_stops_on_the_mask_before_saving(tmp_path):
   state = jax.jit(trainer.init)(jax.random.PRNGKey(0), hp)
   c = ck.Checkpointer(tmp_path / "ckpt")
   with pytest.raises(ValueError, match=r"tol .*tol: allowed tol > 0"):
-    ck.train_with_checkpoints(checked, state, hp, 2, 1, c, meta=ck.run_meta(env, learner, cfg))
+    train_with_checkpoints(checked, state, hp, 2, 1, c, meta=ck.run_meta(env, learner, cfg))
   assert c.all_steps() == []
   c.close()
 

@@ -125,7 +125,7 @@ def test_render_model_keeps_the_env_kinematics():
 
 def test_checkpoint_policy_picks_a_run_of_its_task(tmp_path):
   """No GL: `envs_mjx.render.checkpoint_policy` restores run 1 of a batched finger
-  checkpoint (through `dpp_jax.policy_io.restore_policy`) and refuses the other task."""
+  checkpoint (through `dpp_jax.checkpoint.restore_policy`) and refuses the other task."""
   render = import_render()
   ck = tmp_path / "ck"
   save_untrained_checkpoint(ck)

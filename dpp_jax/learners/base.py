@@ -122,3 +122,10 @@ def check_swept_fields(learner: Learner, names) -> None:
 def policy_snapshot(learner: Learner, state):
   """`learner.snapshot(state)`, or the whole state for a learner that defines none."""
   return state if learner.snapshot is None else learner.snapshot(state)
+
+
+class ExecutionOptions:
+  """Base of a learner's execution settings: how it computes, not what it computes.
+
+  Checkpoints record them but do not compare them: a run may resume with other ones.
+  """

@@ -27,9 +27,9 @@ from typing import Any, Callable, NamedTuple
 import jax
 import numpy as np
 
+from dpp_jax.checkpoint import Policy, save_policy
 from dpp_jax.evaluation import make_policy_rollouts, make_replay_fits, state_values
 from dpp_jax.hparams import HParams
-from dpp_jax.policy_io import Policy, save_policy
 from dpp_jax.presets import get_preset
 from dpp_jax.results import mean_std, pyplot
 from dpp_jax.sweep import Program, compile_programs, make_sweep, select_run
@@ -164,7 +164,7 @@ def cumulative_rotation(reward, reward_scale: float) -> np.ndarray:
 
 
 def greedy_rollout(policy: Policy, steps: int | None = None) -> dict:
-  """The greedy rollout of a restored cap policy (`dpp_jax.policy_io.restore_policy`):
+  """The greedy rollout of a restored cap policy (`dpp_jax.checkpoint.restore_policy`):
   obs [J+1, d_s], action [J], reward [J], rotation_deg [J+1] (the cap angle from the
   start, from the telescoping rewards)."""
   steps = steps or policy.env.spec.horizon
@@ -184,7 +184,7 @@ def policy_dir(out: str, name: str) -> str:
 
 
 def save_variant_policy(out: str, variant: Variant, states, metrics: dict) -> str:
-  """Repetition 0's final TrainState and metrics as a `dpp_jax.policy_io` policy (step T)
+  """Repetition 0's final TrainState and metrics as a `dpp_jax.checkpoint` policy (step T)
   in ``<out>/policy_<name>`` (replacing this study's own earlier output there); its meta's
   extra is the variant's extra with rep 0's seed."""
   path = policy_dir(out, variant.name)

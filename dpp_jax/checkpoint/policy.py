@@ -7,7 +7,7 @@ renderer and the docs' recipes read them back):
   policy = restore_policy(directory, env_from_meta)     # env_from_meta: meta -> (env, params)
   psi = policy.learner.preferences(policy.learner_state, policy.hparams, obs)
 
-A saved policy is a `dpp_jax.checkpoint` directory with one step (the iterations done),
+A saved policy is a `Checkpointer` directory with one step (the iterations done),
 whose meta is `run_meta(env, learner, config, hparams, **extra)`. `restore_policy`
 rebuilds the learner (`learner_from_meta`), the `TrainConfig` and the hyperparameters
 from that meta, rebuilds the meta from them and lets `Checkpointer.restore` compare it
@@ -28,8 +28,10 @@ from typing import Any, Callable, NamedTuple
 import jax
 import numpy as np
 
-from dpp_jax import checkpoint as ckpt
 from dpp_jax import features
+from dpp_jax.checkpoint.lock import HOLDER_FILE, DirectoryLock
+from dpp_jax.checkpoint.manifest import run_meta
+from dpp_jax.checkpoint.store import Checkpointer, Restored, abstract_state, state_step
 from dpp_jax.hparams import HParams
 from dpp_jax.learners import make_learner
 from dpp_jax.sweep import make_sweep, select_run
@@ -49,7 +51,7 @@ class Policy(NamedTuple):
     meta: the saved meta (JSON).
     run: the run picked from a sweep checkpoint (0 for a single run).
     runs: B of a sweep checkpoint, None for a single run.
-    restored: the `dpp_jax.checkpoint.Restored` (the whole state, a sweep's with its [B] axis).
+    restored: the `Restored` (the whole state, a sweep's with its [B] axis).
   """
 
   env: Any
@@ -62,7 +64,7 @@ class Policy(NamedTuple):
   meta: dict
   run: int
   runs: int | None
-  restored: Any
+  restored: Restored
 
 
 def _tuples(x):
@@ -92,24 +94,41 @@ def save_policy(directory: str, env, learner, config: TrainConfig, state, metric
     env: the env (or its spec) the run learned on; with `learner`, `config`, `hparams`
       (host values, per run for a sweep) and `extra` it makes the meta (`run_meta`).
     step: the checkpoint step; default the iterations the state has done.
-    replace: remove `directory` first (a script's own output of an earlier run); without
-      it a directory that already holds a checkpoint is refused.
+    replace: empty `directory` first (a script's own output of an earlier run), under its
+      writer lock; without it a directory that already holds a checkpoint is refused.
 
   Returns:
     The step saved.
 
   Raises:
     ValueError: `directory` already holds a checkpoint (and not `replace`).
+    dpp_jax.checkpoint.CheckpointLockedError: another process writes `directory`.
   """
-  if replace and os.path.isdir(directory):
-    shutil.rmtree(directory)
-  meta = ckpt.run_meta(env, learner, config, hparams, **extra)
-  with ckpt.Checkpointer(directory, max_to_keep=1) as checkpointer:
-    if checkpointer.latest_step() is not None:
-      raise ValueError(f"{directory} already holds a checkpoint: choose an empty directory")
-    step = ckpt.state_step(state) if step is None else step
-    checkpointer.save(step, state, metrics, meta)
+  meta = run_meta(env, learner, config, hparams, **extra)
+  if os.path.lexists(directory) and not os.path.isdir(directory):
+    raise ValueError(f"{directory} is a file, not a directory")
+  os.makedirs(directory, exist_ok=True)
+  with DirectoryLock(directory, role="save_policy"):  # held from before anything is removed to the save
+    if replace:
+      _empty(directory)
+    with Checkpointer(directory, max_to_keep=1) as checkpointer:  # shares the lock
+      if checkpointer.latest_step() is not None:
+        raise ValueError(f"{directory} already holds a checkpoint: choose an empty directory")
+      step = state_step(state) if step is None else step
+      checkpointer.save(step, state, metrics, meta)
   return step
+
+
+def _empty(directory: str) -> None:
+  """Removes everything in `directory` but its lock's holder file (the caller holds the lock)."""
+  for name in os.listdir(directory):
+    path = os.path.join(directory, name)
+    if name == HOLDER_FILE:
+      continue
+    if os.path.isdir(path) and not os.path.islink(path):
+      shutil.rmtree(path)
+    else:
+      os.remove(path)
 
 
 def restore_policy(directory: str, env_from_meta: Callable[[dict], tuple[Any, Any]], *, step: int | None = None,
@@ -132,13 +151,13 @@ def restore_policy(directory: str, env_from_meta: Callable[[dict], tuple[Any, An
   """
   if not os.path.isdir(directory):  # a Checkpointer would create it
     raise FileNotFoundError(f"no checkpoint directory {directory}")
-  with ckpt.Checkpointer(directory, max_to_keep=None, read_only=True) as checkpointer:
+  with Checkpointer(directory, max_to_keep=None, read_only=True) as checkpointer:
     saved = checkpointer.read_meta(step)
     env, env_params = env_from_meta(saved)
     learner = learner_from_meta(env.spec, saved)
     config = TrainConfig(**saved["train_config"])
     host_hp = HParams(**{f: np.asarray(v, np.float64) for f, v in saved["hparams"].items()})
-    meta = ckpt.run_meta(env.spec, learner, config, host_hp, **saved["extra"])
+    meta = run_meta(env.spec, learner, config, host_hp, **saved["extra"])
     batch = runs_in_meta(saved)
     trainer = make_trainer(env, learner, config, env_params)
     hp = host_hp.as_arrays()
@@ -148,7 +167,7 @@ def restore_policy(directory: str, env_from_meta: Callable[[dict], tuple[Any, An
       if not 0 <= run < batch:
         raise ValueError(f"run {run} is out of range: the checkpoint holds {batch} runs")
       keys = make_sweep(HParams(), seeds=range(batch)).keys
-    target = ckpt.abstract_state(trainer, keys, hp, batched=batch is not None)
+    target = abstract_state(trainer, keys, hp, batched=batch is not None)
     restored = checkpointer.restore(target, meta, step=step)
   if batch is None:
     state, metrics, run = restored.state, restored.metrics, 0

@@ -1,4 +1,4 @@
-"""dpp_jax.policy_io: a learned policy saved and restored (one run, a sweep's run), and
+"""dpp_jax.checkpoint.policy: a learned policy saved and restored (one run, a sweep's run), and
 dpp_jax.evaluation's greedy rollouts of it, on the pure-JAX line world (no MuJoCo)."""
 
 import dataclasses
@@ -7,11 +7,10 @@ import jax
 import numpy as np
 import pytest
 
-from dpp_jax.checkpoint import CheckpointMismatchError
+from dpp_jax.checkpoint import CheckpointMismatchError, learner_from_meta, restore_policy, runs_in_meta, save_policy
 from dpp_jax.evaluation import greedy_trajectory, record_episode
 from dpp_jax.hparams import HParams
 from dpp_jax.learners import kdpp
-from dpp_jax.policy_io import learner_from_meta, restore_policy, runs_in_meta, save_policy
 from dpp_jax.sweep import make_sweep, select_run
 from dpp_jax.train import TrainConfig, make_trainer
 from toy_env import LineWorld
