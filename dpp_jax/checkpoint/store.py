@@ -27,6 +27,7 @@ refusal to save non-finite learner weights (`NonFiniteError`).
 from __future__ import annotations
 
 import errno
+import gc
 import logging
 import os
 import shutil
@@ -211,15 +212,17 @@ def _disk_full(e: BaseException) -> str | None:
 class _SaveNoise(logging.Filter):
   """What a failing orbax save prints besides raising, held back while it runs: orbax's
   ERROR log records (each writer thread logs the traceback of the exception `save` then
-  raises) and the unraisable "Event loop is closed" errors of tensorstore writes that end
-  after orbax closed its event loop. `release(emit=True)` passes them on as usual;
-  ``emit=False`` drops them, for a failure reported in one line instead (a full disk)."""
+  raises), asyncio's "Future exception was never retrieved" for the other writes' futures,
+  and the unraisable "Event loop is closed" errors of tensorstore writes that end after
+  orbax closed its event loop. `release` passes on what is held; `drop` first
+  forgets it, for a failure reported in one line instead (a full disk)."""
 
   def __init__(self):
     super().__init__()
     self.records, self.unraisable = [], []
     self._hook = sys.unraisablehook
-    _ORBAX_LOGGER.addFilter(self)
+    for logger in _NOISY_LOGGERS:
+      logger.addFilter(self)
     sys.unraisablehook = self.unraisable.append
 
   def filter(self, record):
@@ -228,19 +231,37 @@ class _SaveNoise(logging.Filter):
       return False
     return True
 
-  def release(self, *, emit: bool) -> None:
-    _ORBAX_LOGGER.removeFilter(self)
+  def drop(self) -> None:
+    self.records.clear()
+    self.unraisable.clear()
+
+  def release(self) -> None:
+    for logger in _NOISY_LOGGERS:
+      logger.removeFilter(self)
     if sys.unraisablehook == self.unraisable.append:
       sys.unraisablehook = self._hook
-    if emit:
-      for record in self.records:
-        _ORBAX_LOGGER.handle(record)
-      for unraisable in self.unraisable:
-        self._hook(unraisable)
-    self.records, self.unraisable = [], []
+    for record in self.records:
+      logging.getLogger(record.name).handle(record)
+    for unraisable in self.unraisable:
+      self._hook(unraisable)
+    self.drop()
 
 
-_ORBAX_LOGGER = logging.getLogger("absl")  # orbax logs through absl's logger
+_NOISY_LOGGERS = (logging.getLogger("absl"), logging.getLogger("asyncio"))  # orbax logs through absl's logger
+
+
+class _DiskFullEchoes(logging.Filter):
+  """Drops asyncio's "exception was never retrieved" records of a full disk: a failed
+  save's other writes leave tasks that are collected later, at the latest at exit, after
+  `CheckpointDiskFullError` has said it in one line. Installed on the first full disk;
+  records of any other exception pass."""
+
+  def filter(self, record):
+    exc = record.exc_info[1] if record.exc_info else None
+    return exc is None or _disk_full(exc) is None
+
+
+_ECHOES = _DiskFullEchoes()
 
 
 def _check_folder(directory: str, name: str, purpose: str) -> None:
@@ -376,6 +397,7 @@ class Checkpointer:
       busy = temporaries or any(t.is_alive() for t in set(threading.enumerate()) - threads_before)
       quiet = 0 if busy else quiet + 1
       time.sleep(0.05)
+    gc.collect()  # the failed writes' futures go now, while their complaints are held back
     self._manager.reload()
 
   def _empty_trash(self):
@@ -452,16 +474,17 @@ class Checkpointer:
     except Exception as e:  # noqa: BLE001 -- orbax/tensorstore raise many types; only a full disk is translated
       reason = _disk_full(e)
       if reason is None:
-        noise.release(emit=True)
         raise
       self._settle_failed_save(threads)  # the partial step removed: its space back, nothing half-written
-      noise.release(emit=False)
+      noise.drop()
+      logging.getLogger("asyncio").addFilter(_ECHOES)  # once: a filter is added to a logger at most once
       latest = self.latest_step()
       raise CheckpointDiskFullError(
         f"the disk is full ({reason}): step {step} was not saved in checkpoint directory {self._directory}; "
         f"the newest checkpoint is still step {latest}, intact: free space, then resume from it",
         directory=self._directory, step=step, last_saved_step=latest) from e
-    noise.release(emit=True)
+    finally:
+      noise.release()
     if not saved:
       raise RuntimeError(f"orbax declined to save step {step} in {self._directory}")
     self._empty_trash()

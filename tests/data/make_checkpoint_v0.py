@@ -1,14 +1,14 @@
-"""Writes tests/data/checkpoint_v0: a checkpoint of an older dpp_jax, for the restore test.
+"""Writes tests/data/checkpoint_v0: a checkpoint of format dpp_jax.checkpoint/1, which
+tests/test_checkpoint.py checks is refused in one line (format 2 does not read format 1).
 
-It was run with the library as of commit 7851580^ (before HParams.learning_rate, the
-keeping options of TrainConfig, KernelConfig.regularizer, the invalid_hparams and
-solve_jitter metrics and the buffer's quarantine), e.g.
+It was run with the library as of commit 7851580^ (an early format-1 writer: its manifest
+has no CRC-32s yet), with that commit's API (`ck.train_with_checkpoints`), e.g.
 
   git archive 7851580^ dpp_jax envs_mjx tests | tar -x -C /tmp/v0
   PYTHONPATH=/tmp/v0 TESTS_DIR=/tmp/v0/tests python tests/data/make_checkpoint_v0.py OUT
 
 A 2-run kdpp sweep on the toy line world (capacity 16, T = 4, I = 2, J = 8), saved after
-2 iterations: step 2, 80 KB. tests/test_checkpoint.py builds the same run.
+2 iterations: step 2, 80 KB.
 """
 
 import os
