@@ -33,10 +33,24 @@ KEY = jax.random.PRNGKey(0)
 META = ck.run_meta(ENV, LEARNER, CFG, HP)
 TINY = ["--kinematics", "analytic", "--dof", "2", "-T", "1", "-I", "1", "-J", "5", "--seeds", "1", "--capacity", "8"]
 
+# In a child process with NO_DIRECTORY_FLOCK set: flock refuses directories as NFS does (an
+# exclusive flock needs a descriptor open for writing, which a directory cannot have).
+NFS_LIKE = textwrap.dedent("""
+  import errno, fcntl, os, stat
+  def nfs_like(flock=fcntl.flock):
+    def nfs_like_flock(fd, operation):
+      if stat.S_ISDIR(os.fstat(fd).st_mode):
+        raise OSError(errno.EBADF, os.strerror(errno.EBADF))
+      return flock(fd, operation)
+    return nfs_like_flock
+  if os.environ.get("NO_DIRECTORY_FLOCK"):
+    fcntl.flock = nfs_like()
+""")
+
 # A process that holds DIR as a writer: it prints "holding <pid>", then on each line of
 # stdin saves the next step of a single run ("save"), or exits ("exit"; "kill" exits
 # without closing anything, as a crash would).
-HOLDER = textwrap.dedent("""
+HOLDER = NFS_LIKE + textwrap.dedent("""
   import os, sys
   sys.path.insert(0, {tests!r})
   import jax
@@ -73,7 +87,7 @@ HOLDER = textwrap.dedent("""
 """)
 
 # Opens DIR as a writer: exits 0 ("opened"), or 7 printing a CheckpointLockedError.
-SECOND = textwrap.dedent("""
+SECOND = NFS_LIKE + textwrap.dedent("""
   import sys
   from dpp_jax import checkpoint as ck
   try:
@@ -88,11 +102,11 @@ SECOND = textwrap.dedent("""
 class Holder:
   """The HOLDER script as a child process."""
 
-  def __init__(self, tmp_path, directory):
+  def __init__(self, tmp_path, directory, env=None):
     script = tmp_path / "holder.py"
     script.write_text(HOLDER.format(tests=TESTS))
     self.proc = subprocess.Popen([sys.executable, str(script), str(directory)], stdin=subprocess.PIPE,
-                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     line = self.proc.stdout.readline().split()
     assert line and line[0] == "holding", self.proc.stderr.read()[-3000:]
     self.pid = int(line[1])
@@ -114,10 +128,11 @@ class Holder:
     self.proc.stderr.close()
 
 
-def _second(tmp_path, directory):
+def _second(tmp_path, directory, env=None):
   script = tmp_path / "second.py"
   script.write_text(SECOND)
-  return subprocess.run([sys.executable, str(script), str(directory)], capture_output=True, text=True, timeout=120)
+  return subprocess.run([sys.executable, str(script), str(directory)], capture_output=True, text=True, timeout=120,
+                        env=env)
 
 
 @pytest.fixture
@@ -214,6 +229,38 @@ def test_a_killed_holder_leaves_a_lock_the_next_writer_takes_and_a_forked_child_
     assert not (directory / ".lock").exists()
   finally:
     os.kill(child, 9)
+
+
+def test_where_directories_cannot_be_locked_the_lock_file_is_the_lock(tmp_path, monkeypatch):
+  """The fallback (NFS-like flock, simulated): DIR/.lock itself is opened for writing and
+  locked. A second writer is refused naming the holder; deleting the lock file there can
+  let a second writer in, so the holder's next save stops with one line saying so."""
+  import fcntl
+
+  env = dict(os.environ, NO_DIRECTORY_FLOCK="1")
+  directory = tmp_path / "ckpt"
+  holder = Holder(tmp_path, directory, env=env)
+  try:
+    assert holder.tell("save") == "saved 1"
+    assert json.loads((directory / ".lock").read_text())["pid"] == holder.pid  # the name, in the locked file
+    second = _second(tmp_path, directory, env=env)
+    assert second.returncode == 7 and f"is in use by another writer (process {holder.pid} on " in second.stdout
+    namespace = {}
+    exec(NFS_LIKE, namespace)
+    monkeypatch.setattr(fcntl, "flock", namespace["nfs_like"]())
+    with pytest.raises(ck.CheckpointLockedError, match=f"process {holder.pid} on"):  # this process too
+      ck.Checkpointer(directory)
+    os.remove(directory / ".lock")
+    answer = holder.tell("save")
+    assert answer == (f"error CheckpointLockedError checkpoint directory {directory}: its lock file "
+                      f"{directory}/.lock was removed or replaced while this process held it (this filesystem "
+                      "cannot lock the directory itself), so another writer may have got in; not saving step 2")
+    holder.close()
+    with ck.Checkpointer(directory) as c:  # free again; the fallback's lock file is taken
+      assert c.all_steps() == [1] and json.loads((directory / ".lock").read_text())["pid"] == os.getpid()
+    assert not (directory / ".lock").exists()
+  finally:
+    holder.close()
 
 
 def test_writers_in_one_process_share_the_lock_until_the_last_closes(tmp_path):

@@ -18,10 +18,17 @@ If DIR was removed, moved or replaced, the writer stops (`CheckpointLockedError`
 than re-locking: the steps it has written are in the directory it locked, and a directory
 now at that path may be another run's, so writing on could only mix two runs.
 
+Where a directory cannot be flock'ed exclusively (NFS emulates flock with byte-range locks,
+which need a descriptor open for writing, and a directory cannot be opened for writing),
+the lock falls back to ``DIR/.lock`` itself, opened for writing and flock'ed, as a lock
+file; the holder's name is written into it. That file can be deleted under a live holder,
+so there `verify` also checks that ``DIR/.lock`` is still the file it locked, and stops the
+writer if not: another writer may have got in meanwhile, and re-locking could not undo that.
+
 Holders in one process share the lock (a count), as a `Checkpointer` and the CLI's
 ``--out`` on the same directory do; a child made by ``fork`` does not inherit it (its
 copies of the descriptors are closed), so a stray child cannot keep a dead writer's lock.
-flock is advisory and local: on a network filesystem without flock support it may not hold.
+flock is advisory: it binds only writers that take it.
 """
 
 from __future__ import annotations
@@ -37,13 +44,17 @@ import time
 from dpp_jax.checkpoint.errors import CheckpointError, CheckpointLockedError
 
 HOLDER_FILE = ".lock"
+_BUSY = (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES)
+# flock's answers where a filesystem cannot lock a directory exclusively (NFS: EBADF).
+_NO_DIRECTORY_LOCK = (errno.EBADF, errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOTSUP, errno.EINVAL)
 
 
 class _Held:
-  """One process's lock on one directory: the open descriptor and how many hold it."""
+  """One process's lock on one directory: the locked descriptor, what it is, how many hold it."""
 
-  def __init__(self, fd: int, pid: int, info: dict):
+  def __init__(self, fd: int, pid: int, info: dict, lock_file: tuple[int, int] | None):
     self.fd, self.pid, self.info, self.count = fd, pid, info, 1
+    self.lock_file = lock_file  # (st_dev, st_ino) of DIR/.lock when the lock is on that file
 
 
 _HELD: dict[tuple[int, int], _Held] = {}  # (st_dev, st_ino) of the directory -> its lock
@@ -63,12 +74,15 @@ def _forget_in_child() -> None:
 os.register_at_fork(after_in_child=_forget_in_child)
 
 
+def _key(st: os.stat_result) -> tuple[int, int]:
+  return st.st_dev, st.st_ino
+
+
 def _holder_text(directory: str) -> str:
   """Who holds the lock, from DIR/.lock (never blocks: a fifo or a folder there is reported)."""
   path = os.path.join(directory, HOLDER_FILE)
   try:
-    mode = os.lstat(path).st_mode
-    if not stat.S_ISREG(mode):
+    if not stat.S_ISREG(os.lstat(path).st_mode):
       return f"holder not recorded: {path} is not a regular file"
     with open(path, encoding="utf-8", errors="replace") as f:
       text = f.read(1000).strip()
@@ -84,12 +98,22 @@ def _holder_text(directory: str) -> str:
     return f"holder: {text.splitlines()[0][:200]}" if text else "holder not recorded"
 
 
-def _write_holder(directory: str, info: dict, what: str) -> None:
-  """Writes DIR/.lock atomically (temporary file, then rename onto it)."""
+def _write_error(what: str, directory: str, path: str, e: OSError) -> CheckpointError:
+  full = " (the disk is full)" if e.errno in (errno.ENOSPC, errno.EDQUOT) else ""
+  return CheckpointError(f"{what} {directory}: cannot write {path}{full}: {e.strerror or e}")
+
+
+def _check_not_a_folder(what: str, directory: str) -> None:
   path = os.path.join(directory, HOLDER_FILE)
   if os.path.isdir(path) and not os.path.islink(path):
     raise CheckpointError(f"{what} {directory}: {path} is a directory; the writer records its name in a file "
                           "there: remove that directory")
+
+
+def _write_holder(directory: str, info: dict, what: str) -> None:
+  """Writes DIR/.lock atomically (temporary file, then rename onto it)."""
+  _check_not_a_folder(what, directory)
+  path = os.path.join(directory, HOLDER_FILE)
   tmp = f"{path}.{os.getpid()}.tmp"
   try:
     with open(tmp, "w", encoding="utf-8") as f:
@@ -100,12 +124,17 @@ def _write_holder(directory: str, info: dict, what: str) -> None:
       os.remove(tmp)
     except OSError:
       pass
-    full = " (the disk is full)" if e.errno in (errno.ENOSPC, errno.EDQUOT) else ""
-    raise CheckpointError(f"{what} {directory}: cannot write {path}{full}: {e.strerror or e}") from e
+    raise _write_error(what, directory, path, e) from e
 
 
-def _key(st: os.stat_result) -> tuple[int, int]:
-  return st.st_dev, st.st_ino
+def _write_into(fd: int, info: dict, what: str, directory: str) -> None:
+  """Writes the holder's name into the locked lock file itself (the fallback: renaming
+  another file onto it would leave the lock on an unlinked inode)."""
+  try:
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, (json.dumps(info) + "\n").encode(), 0)
+  except OSError as e:
+    raise _write_error(what, directory, os.path.join(directory, HOLDER_FILE), e) from e
 
 
 class DirectoryLock:
@@ -125,8 +154,7 @@ class DirectoryLock:
   def __init__(self, directory, *, what: str = "checkpoint directory", role: str = "a Checkpointer",
                hint: str = "wait for that run to finish, or use another directory"):
     self.directory = os.path.abspath(os.fspath(directory))
-    self.what = what
-    self._key = None
+    self.what, self._hint, self._key = what, hint, None
     try:
       fd = os.open(self.directory, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
     except OSError as e:
@@ -138,34 +166,75 @@ class DirectoryLock:
       held.count += 1
       self._key = key
       return
+    info = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.time(), "role": role}
     try:
       fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError as e:
       os.close(fd)
-      if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-        raise CheckpointLockedError(
-          f"{what} {self.directory} is in use by another writer ({_holder_text(self.directory)}); {hint}") from e
-      raise CheckpointError(f"{what} {self.directory} cannot be locked ({e.strerror or e}): "
-                            "flock is not supported on this filesystem?") from e
-    info = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.time(), "role": role}
-    try:
-      _write_holder(self.directory, info, what)
-    except BaseException:
-      os.close(fd)  # closing the only descriptor drops the lock
-      raise
-    _HELD[key] = _Held(fd, os.getpid(), info)
+      if e.errno in _BUSY:
+        raise self._refusal() from e
+      if e.errno not in _NO_DIRECTORY_LOCK:
+        raise CheckpointError(f"{what} {self.directory} cannot be locked ({e.strerror or e})") from e
+      fd, lock_file = self._lock_the_file(info)
+    else:
+      lock_file = None
+      try:
+        _write_holder(self.directory, info, what)
+      except BaseException:
+        os.close(fd)  # closing the only descriptor drops the lock
+        raise
+    _HELD[key] = _Held(fd, os.getpid(), info, lock_file)
     self._key = key
+
+  def _refusal(self) -> CheckpointLockedError:
+    return CheckpointLockedError(f"{self.what} {self.directory} is in use by another writer "
+                                 f"({_holder_text(self.directory)}); {self._hint}")
+
+  def _lock_the_file(self, info: dict) -> tuple[int, tuple[int, int]]:
+    """The fallback: (fd, its (dev, ino)) of DIR/.lock opened for writing and flock'ed. A
+    file its holder removed just before we locked it is not the lock any more: then the
+    new file at the path is locked instead."""
+    _check_not_a_folder(self.what, self.directory)
+    path = os.path.join(self.directory, HOLDER_FILE)
+    for _ in range(100):
+      try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+      except OSError as e:
+        raise CheckpointError(f"{self.what} {self.directory}: cannot open {path} to lock it: {e.strerror or e}") from e
+      try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+      except OSError as e:
+        os.close(fd)
+        if e.errno in _BUSY:
+          raise self._refusal() from e
+        raise CheckpointError(f"{self.what} {self.directory} cannot be locked ({e.strerror or e}): "
+                              "flock is not supported on this filesystem?") from e
+      try:
+        same = _key(os.stat(path)) == _key(os.fstat(fd))
+      except OSError:
+        same = False
+      if same:
+        try:
+          _write_into(fd, info, self.what, self.directory)
+        except BaseException:
+          os.close(fd)
+          raise
+        return fd, _key(os.fstat(fd))
+      os.close(fd)
+    raise CheckpointLockedError(f"{self.what} {self.directory}: could not lock {path}: it keeps being replaced")
 
   @property
   def held(self) -> bool:
     return self._key is not None
 
   def verify(self, doing: str = "going on") -> None:
-    """Raises unless the path still names the directory this lock holds; writes DIR/.lock
-    again if it was removed.
+    """Raises unless the path still names the directory this lock holds (and, for the
+    fallback lock file, DIR/.lock is still that file); writes DIR/.lock again if it was
+    removed (a lock on the directory).
 
     Raises:
-      CheckpointLockedError: the directory was removed, moved or replaced (this writer stops).
+      CheckpointLockedError: the directory (or the fallback's lock file) was removed,
+        moved or replaced: this writer stops.
     """
     held = _HELD.get(self._key) if self._key is not None else None
     if held is None:
@@ -178,7 +247,17 @@ class DirectoryLock:
       raise CheckpointLockedError(
         f"{self.what} {self.directory} was removed or replaced while this process held it; not {doing} "
         "(the path no longer names the directory this writer locked)")
-    if not os.path.lexists(os.path.join(self.directory, HOLDER_FILE)):
+    path = os.path.join(self.directory, HOLDER_FILE)
+    if held.lock_file is not None:
+      try:
+        same = _key(os.stat(path)) == held.lock_file
+      except OSError:
+        same = False
+      if not same:
+        raise CheckpointLockedError(
+          f"{self.what} {self.directory}: its lock file {path} was removed or replaced while this process held it "
+          f"(this filesystem cannot lock the directory itself), so another writer may have got in; not {doing}")
+    elif not os.path.lexists(path):
       _write_holder(self.directory, held.info, self.what)
 
   def release(self) -> None:
@@ -191,10 +270,13 @@ class DirectoryLock:
     if held.count > 0:
       return
     del _HELD[key]
+    path = os.path.join(self.directory, HOLDER_FILE)
     try:
       try:
-        if _key(os.stat(self.directory)) == key:  # not another directory now at this path
-          os.remove(os.path.join(self.directory, HOLDER_FILE))
+        ours = (_key(os.stat(path)) == held.lock_file if held.lock_file is not None
+                else _key(os.stat(self.directory)) == key)  # not another directory now at this path
+        if ours:
+          os.remove(path)
       except OSError:
         pass
     finally:
