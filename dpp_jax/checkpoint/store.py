@@ -6,7 +6,8 @@ Step N holds the run after N iterations (N = `TrainState.iteration`):
   DIR/N/history    the stacked per-iteration metrics so far, name -> [N] (or [B, N])
   DIR/N/meta       JSON: what must agree to resume (`manifest.run_meta`)
   DIR/N/manifest   JSON: format, shapes, dtypes and CRC-32s (`manifest.build_manifest`)
-  DIR/.lock        the writer's name; the writer's lock is on DIR itself (`lock`)
+  DIR/.lock        the writer's name; the writer's lock is on DIR itself (`lock`: on this
+                   file where a filesystem cannot lock a directory)
   DIR/.trash       old steps on their way out (orbax's `todelete_subdir`)
   DIR/.corrupt     damaged steps moved aside by ``restore(..., fallback=True)``
 
