@@ -8,7 +8,7 @@
   policy    a learned policy on disk (`save_policy`, `restore_policy`)
 
 The chunked driver that saves as it trains is `dpp_jax.chunked.train_with_checkpoints`
-(also `dpp_jax.train_with_checkpoints`), beside the training loop. docs/checkpoints.md
+(also `dpp_jax.train_with_checkpoints`), beside the training loop. docs/guide/checkpoints.md
 states the guarantees and how each is kept.
 """
 

@@ -13,7 +13,7 @@ Step N holds the run after N iterations (N = `TrainState.iteration`):
 
 orbax (0.12, through its public API only) writes a step into a temporary directory,
 renames it into place when complete, and lists finished steps only. This module adds what
-orbax does not give (docs/checkpoints.md states each guarantee and its test): the CRC-32s
+orbax does not give (docs/guide/checkpoints.md states each guarantee and its test): the CRC-32s
 checked on every restore (a damaged step raises `CheckpointCorruptError`; ``fallback=True``
 moves it to DIR/.corrupt and tries the next older one); the meta comparison before any
 array is read (`CheckpointMismatchError` names each differing field; only
@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dpp_jax.checkpoint import manifest as mf
+import dpp_jax.checkpoint.manifest as mf
 from dpp_jax.checkpoint.errors import (
   CheckpointCorruptError,
   CheckpointDiskFullError,
