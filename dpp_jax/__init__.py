@@ -39,7 +39,8 @@ from dpp_jax.operators import (
   scaled_log_sum_exp,
   softmax_policy,
 )
-from dpp_jax.checkpoint import Checkpointer, train_with_checkpoints
+from dpp_jax.checkpoint import Checkpointer
+from dpp_jax.chunked import train_with_checkpoints
 from dpp_jax.host import GymnasiumHostEnv, HostEnv, HostLoopError, HostTrainer, make_host_trainer
 from dpp_jax.recipe import Setup, from_recipe, recipe_of
 from dpp_jax.sharding import batch_mesh, gather_to_host, run_sharded_sweep, shard_runs

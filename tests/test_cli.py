@@ -115,7 +115,6 @@ def _rows(path):
 @pytest.fixture(scope="module")
 def checkpointed(tmp_path_factory):
   """A 4-iteration sweep checkpointed every 2 iterations, run as on a terminal (progress bar)."""
-  import jax
 
   tmp = tmp_path_factory.mktemp("cli_ckpt")
   ckpt, out = str(tmp / "ckpt"), tmp / "first"

@@ -6,7 +6,6 @@ import importlib.util
 import json
 import math
 import os
-import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MODULE = "scripts.bench.roofline"  # run as python -m MODULE from ROOT

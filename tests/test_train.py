@@ -9,7 +9,7 @@ from dpp_jax.hparams import HParams
 from dpp_jax.learners import kdpp
 from dpp_jax.sweep import make_sweep, run_sweep
 from dpp_jax.train import TrainConfig, make_train, make_trainer
-from toy_env import LineState, LineWorld
+from toy_env import LineWorld
 
 CFG = TrainConfig(iterations=8, rollouts=3, steps=30)
 HP = HParams(eta=1.0, eta_explore=1.0, gamma=0.9, sigma=0.1, tol=0.05)
