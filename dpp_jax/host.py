@@ -74,7 +74,8 @@ from dpp_jax.buffer import Transitions, buffer_add, newest_rows
 from dpp_jax.env import EnvSpec
 from dpp_jax.hparams import HParams, hparams_violations, validate_hparams
 from dpp_jax.learners.base import Learner
-from dpp_jax.train import TrainConfig, TrainState, batch_metrics, exploration_logits, initial_state, target_divergence
+from dpp_jax.train import (TrainConfig, TrainState, batch_metrics, exploration_logits, initial_state, target_divergence,
+                           test_score)
 
 Callback = Callable[[int, TrainState, dict], Any]
 
@@ -320,22 +321,9 @@ def explore(loop: HostLoop, learner_state, hparams: HParams, step_keys: np.ndarr
   return Transitions(obs_buf, action_buf, reward_buf, next_buf)
 
 
-def host_test_score(rewards: Sequence[float], metric: str, dtype):
-  """The test reward from the test rollout's rewards (J of them, fewer when it ended
-  early), as `dpp_jax.train.test_score` defines it: the last reward (``"last"``) or their
-  sum (``"sum"``), a NumPy scalar of `dtype`.
-
-  NumPy rather than a call of `test_score` (jnp.sum): NumPy's pairwise sum and XLA's
-  reduction add float32 rewards in different orders, which would change the host loop's
-  ``"sum"`` test rewards in their last bits.
-  """
-  rewards = np.asarray(rewards, dtype)
-  return rewards[-1] if metric == "last" else np.sum(rewards, dtype=dtype)
-
-
 def greedy_test_rollout(loop: HostLoop, learner_state, hparams: HParams, where: dict):
   """Step 4 on the host: the greedy rollout of J steps from ``env.reset()``, stopped at
-  its first ``done``; returns its `host_test_score`. Updates `where` as `explore` does."""
+  its first ``done``; returns its `dpp_jax.train.test_score`. Updates `where` as `explore` does."""
   where.update(rollout=None, step=None)
   obs = _as_obs(loop.env.reset(), loop.spec.obs_size, loop.dtype)
   no_key = np.zeros((2,), np.uint32)  # greedy: the key is not used
@@ -347,7 +335,7 @@ def greedy_test_rollout(loop: HostLoop, learner_state, hparams: HParams, where: 
     rewards.append(reward)
     if done:
       break
-  return host_test_score(rewards, loop.spec.test_metric, loop.dtype)
+  return test_score(np.asarray(rewards, loop.dtype), loop.spec.test_metric, xp=np)
 
 
 def host_metrics(fit_metrics: dict, test_reward, spec: EnvSpec, iteration: int, dtype) -> dict:

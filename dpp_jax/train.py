@@ -176,14 +176,16 @@ def exploration_logits(psi, hparams: HParams, uniform):
   return jnp.where(uniform, jnp.zeros_like(psi), hparams.eta_explore * psi)
 
 
-def test_score(rewards, metric: str):
+def test_score(rewards, metric: str, xp=jnp):
   """The greedy test rollout's score from its [J] rewards: the last step's reward
   (``"last"``, §5.2.1: "the reward from a test rollout of the last state") or their sum
-  (``"sum"``, §3.3)."""
+  (``"sum"``, §3.3). `xp` is the array module: `jnp` in the compiled loop, `np` on the
+  host (`dpp_jax.host`), whose pairwise sum adds float32 rewards in another order than
+  XLA's reduction."""
   if metric == "last":
     return rewards[-1]
   if metric == "sum":
-    return jnp.sum(rewards)
+    return xp.sum(rewards)
   raise ValueError(f"test_metric must be 'last' or 'sum', got {metric!r}")
 
 
