@@ -23,7 +23,7 @@ import numpy as np
 from dpp_jax import operators
 from dpp_jax.buffer import Buffer, Transitions
 from dpp_jax.hparams import HParams, check_positive_int
-from dpp_jax.train import TrainConfig, make_trainer, rollout
+from dpp_jax.train import TrainConfig, make_trainer, rollout, test_score
 
 
 def train_with_test(env, learner, cfg: TrainConfig, test_steps: int, env_params=None, test_params=None):
@@ -42,7 +42,7 @@ def train_with_test(env, learner, cfg: TrainConfig, test_steps: int, env_params=
   def test(learner_state, hparams):
     prefs = lambda obs: learner.preferences(learner_state, hparams, obs)  # noqa: E731
     traj, _ = rollout(env, test_params, prefs, jax.random.PRNGKey(0), test_steps, greedy=True)
-    return traj.reward[-1] if spec.test_metric == "last" else jnp.sum(traj.reward)
+    return test_score(traj.reward, spec.test_metric)
 
   def iteration(hparams, state, _):
     state, m = trainer.run(state, hparams, 1)
