@@ -22,15 +22,21 @@ An environment may also say how to learn it: ``env.recipe(name="recommended")`` 
 with the environment because the settings that learn a task are a property of the task;
 `dpp_jax` holds the algorithms and stays neutral (`HParams()` is a starting point, not a
 recipe for any task).
+
+`check_env(env)` is the environment checker (gymnasium's ``check_env`` for a JAX
+environment): it traces one reset, observation and step with `jax.eval_shape` (nothing is
+compiled or run) and raises a one-line error for what would otherwise fail deep inside the
+training program. `make_trainer` runs it at construction.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Literal, Mapping, Protocol
+from typing import Any, Literal, Mapping, NamedTuple, Protocol
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 TestMetric = Literal["last", "sum"]
@@ -105,6 +111,101 @@ class Env(Protocol):
   def step(self, params: Any, state: Any, action: Any) -> tuple[Any, Any]: ...
 
   def observe(self, params: Any, state: Any) -> Any: ...
+
+
+class EnvShapes(NamedTuple):
+  """What `check_env` found: the shapes and dtypes of one traced reset and step.
+
+  Attributes:
+    state: the state pytree of `reset` (and of `step`), as `jax.ShapeDtypeStruct` leaves.
+    obs: `observe`'s [obs_size] float observation.
+    reward: `step`'s scalar reward.
+  """
+
+  state: Any
+  obs: jax.ShapeDtypeStruct
+  reward: jax.ShapeDtypeStruct
+
+
+# What the training loop passes: a raw PRNG key (`jax.random.PRNGKey`) and an int32 [] action.
+_KEY = jax.ShapeDtypeStruct((2,), jnp.uint32)
+_ACTION = jax.ShapeDtypeStruct((), jnp.int32)
+
+
+def _first_line(error: BaseException) -> str:
+  text = str(error).strip().splitlines()
+  return f"{type(error).__name__}: {text[0] if text else ''}"
+
+
+def _traced(name: str, call: str, fn, *args):
+  """`jax.eval_shape(fn, *args)`, or a ValueError naming the call that cannot be traced."""
+  try:
+    return jax.eval_shape(fn, *args)
+  except Exception as e:  # any tracing error: the user's code, reported with its first line
+    raise ValueError(f"env {name}: {call} cannot be traced ({_first_line(e)})") from e
+
+
+def _describe(x) -> str:
+  return f"{getattr(x, 'dtype', type(x).__name__)}{list(np.shape(x))}"
+
+
+def check_env(env: Any, params: Any = None) -> EnvShapes:
+  """Checks that `env` implements `Env` as the training loop calls it; returns its shapes.
+
+  One `reset`, `observe` and `step` are traced with `jax.eval_shape` (no compilation, no
+  device work) on `params` (default ``env.default_params()``), a raw PRNG key and a traced
+  int32 [] action, the loop's own arguments: the loop draws the action as an index into
+  ``spec.action_table`` and casts it to int32, so `step` must accept a traced int32
+  index (a Python ``if action == 0`` fails here, not in the compiled program). Checked:
+
+    - ``env.spec`` is an `EnvSpec` and `default_params`, `reset`, `step`, `observe` exist;
+    - `observe` gives one float array of shape [spec.obs_size];
+    - `step` returns a pair (state, reward) with a scalar real reward;
+    - `step` keeps the state's structure, and every leaf's shape and dtype (a scan carry).
+
+  Raises:
+    TypeError: `spec` is not an `EnvSpec`, or a method is missing.
+    ValueError: one line naming the call, what it gave and what is expected.
+  """
+  spec = getattr(env, "spec", None)
+  if not isinstance(spec, EnvSpec):
+    raise TypeError(f"env.spec must be a dpp_jax.EnvSpec, got {type(spec).__name__}")
+  name = spec.name
+  for method in ("default_params", "reset", "step", "observe"):
+    if not callable(getattr(env, method, None)):
+      raise TypeError(f"env {name}: has no method {method}() (dpp_jax.env.Env: default_params, reset, step, observe)")
+  if params is None:
+    params = env.default_params()
+  state = _traced(name, "reset(params, key)", env.reset, params, _KEY)
+  obs = _traced(name, "observe(params, state)", env.observe, params, state)
+  if not isinstance(obs, jax.ShapeDtypeStruct):
+    raise ValueError(f"env {name}: observe(params, state) gives a {type(obs).__name__}: expected one array "
+                     f"[{spec.obs_size}] (spec.obs_size)")
+  if tuple(obs.shape) != (spec.obs_size,):
+    raise ValueError(f"env {name}: observe(params, state) has shape {list(obs.shape)}: expected [{spec.obs_size}] "
+                     "(spec.obs_size)")
+  if not jnp.issubdtype(obs.dtype, jnp.floating):
+    raise ValueError(f"env {name}: observe(params, state) has dtype {obs.dtype}: expected a float dtype")
+  out = _traced(name, "step(params, state, action int32[])", env.step, params, state, _ACTION)
+  if not isinstance(out, (tuple, list)) or len(out) != 2:
+    raise ValueError(f"env {name}: step(params, state, action) gives {type(out).__name__}"
+                     f"{'' if not isinstance(out, (tuple, list)) else f' of {len(out)} items'}: expected a pair "
+                     "(next state, reward)")
+  next_state, reward = out
+  if not isinstance(reward, jax.ShapeDtypeStruct) or tuple(reward.shape) != ():
+    raise ValueError(f"env {name}: step's reward is {_describe(reward)}: expected a scalar []")
+  if not (jnp.issubdtype(reward.dtype, jnp.floating) or jnp.issubdtype(reward.dtype, jnp.integer)):
+    raise ValueError(f"env {name}: step's reward has dtype {reward.dtype}: expected a real number (float)")
+  before, after = jax.tree_util.tree_structure(state), jax.tree_util.tree_structure(next_state)
+  if before != after:
+    raise ValueError(f"env {name}: step changes the state's structure from {before} to {after}: expected the "
+                     "structure reset gives")
+  paths = jax.tree_util.tree_flatten_with_path(state)[0]
+  for (path, old), new in zip(paths, jax.tree_util.tree_leaves(next_state)):
+    if tuple(old.shape) != tuple(new.shape) or old.dtype != new.dtype:
+      raise ValueError(f"env {name}: step changes state{jax.tree_util.keystr(path)} from {_describe(old)} to "
+                       f"{_describe(new)}: expected the shape and dtype reset gives")
+  return EnvShapes(state=state, obs=obs, reward=reward)
 
 
 RECOMMENDED = "recommended"
