@@ -24,15 +24,17 @@ sweep's batch) before anything is traced and raises a one-line ValueError naming
 field and its allowed range. Under a JAX transformation the values are tracers, which it
 skips; for those, `hparams_violations(hparams)` computes the same checks inside the
 program as an int32 bitmask (bit i set: field ``HParams._fields[i]`` is invalid), meant
-to be returned as the metric ``invalid_hparams``; `raise_for_violations(metrics_or_mask)`
-turns a nonzero mask, fetched to the host, into the same ValueError::
+to be returned as the metric ``invalid_hparams``; `raise_if_invalid(metrics_or_mask)` (the
+checked mode of a jitted run, exported as ``dpp_jax.raise_if_invalid``) turns a nonzero
+mask, fetched to the host, into the same ValueError::
 
   mask = jax.jit(hparams_violations)(HParams(eta=-1.0).as_arrays())
-  raise_for_violations(mask)  # ValueError: eta is out of range ...: allowed eta > 0
+  raise_if_invalid(mask)  # ValueError: invalid hyperparameter(s) eta ...: allowed eta > 0
 
 `check_hparams_shapes(hparams, spec, batch_shape)` checks the leaves' shapes against an
 environment (bandwidths scalar or one per state / action dimension, every other field
-scalar per run) before tracing.
+scalar per run). Shapes are static, so it works on tracers too: the training loop calls it
+on entry, inside `jax.jit` and per run inside `jax.vmap`, before anything compiles.
 """
 
 from __future__ import annotations
@@ -240,36 +242,56 @@ def violation_fields(mask) -> list[str]:
   return [name for i, name in enumerate(HParams._fields) if bits & (1 << i)]
 
 
-def raise_for_violations(metrics_or_mask, key: str = "invalid_hparams") -> None:
-  """Raises ValueError naming each field flagged by `hparams_violations` and its range.
+def raise_if_invalid(metrics, key: str = "invalid_hparams") -> None:
+  """The checked mode of a compiled run: raises ValueError if its hyperparameters were invalid.
+
+  Under `jax.jit` or `jax.vmap` the hyperparameters are tracers that `validate_hparams`
+  cannot see; the training loop computes the same checks inside the program
+  (`hparams_violations`) and returns them as ``metrics["invalid_hparams"]``, and the run
+  goes on to its end. Call this on the metrics the program returns (a single run's [T],
+  a sweep's [B, T], a chunk's, on the device or the host)::
+
+    state, metrics = jax.jit(train)(key, hparams)
+    dpp_jax.raise_if_invalid(metrics)  # ValueError: invalid hyperparameter(s) eta in run(s) [1] ...
 
   Args:
-    metrics_or_mask: the mask (any shape: [], [B], [T], [B, T]; device or host), or a
-      metrics dict holding it under `key` (what a run's metrics carry once the training
-      loop returns ``metrics["invalid_hparams"] = hparams_violations(hparams)``).
+    metrics: a metrics dict holding the mask under `key` (with ``"iteration"`` beside it,
+      the runs are told apart from the iterations: [T] is one run, [B, T] a batch), or the
+      mask itself (any shape; a leading axis longer than 1 is read as runs).
+    key: the mask's entry in `metrics`.
 
   Raises:
     KeyError: a dict without `key` (the loop does not compute the check).
-    ValueError: some bit is set; the message names the fields, their allowed ranges and
-      (for a mask with a leading run axis) the runs.
+    ValueError: some bit is set; one line naming the fields, their allowed ranges and
+      (for a batch) the runs and the first iteration that carries the flag.
   """
-  mask = metrics_or_mask
-  if isinstance(metrics_or_mask, dict):
-    if key not in metrics_or_mask:
+  mask, iteration = metrics, None
+  if isinstance(metrics, dict):
+    if key not in metrics:
       raise KeyError(f"metrics have no {key!r} entry: return hparams_violations(hparams) as that metric")
-    mask = metrics_or_mask[key]
+    mask, iteration = metrics[key], metrics.get("iteration")
   host = np.asarray(jax.device_get(mask))
   names = violation_fields(host)
   if not names:
     return
+  # The runs' axis: the leading one of a [B, T] mask (``iteration`` has the mask's shape);
+  # a [T] mask of one run has none. Without ``iteration``, a leading axis > 1 counts as runs.
+  run_axis = host.ndim >= 1 and host.shape[0] > 1 if iteration is None else host.ndim >= 2
   where = ""
-  if host.ndim >= 1 and host.shape[0] > 1:
+  if run_axis:
     per_run = host.reshape(host.shape[0], -1).any(axis=1)
     where = f" in run(s) {np.flatnonzero(per_run).tolist()}"
+  if iteration is not None:
+    its = np.broadcast_to(np.asarray(jax.device_get(iteration)), host.shape)
+    where += f" (from iteration {int(its[host != 0].min())})"
   dtype = run_dtype().name
   ranges = "; ".join(f"{n}: allowed {_RANGES[n][1]}" for n in names)
   raise ValueError(f"invalid hyperparameter(s) {', '.join(names)}{where} (found inside the compiled run, "
                    f"checked in {dtype}: finite, in range, not subnormal): {ranges}")
+
+
+# The earlier name, used by `dpp_jax.checkpoint`.
+raise_for_violations = raise_if_invalid
 
 
 def check_hparams_shapes(hparams: HParams, spec, batch_shape=()) -> HParams:
@@ -285,20 +307,21 @@ def check_hparams_shapes(hparams: HParams, spec, batch_shape=()) -> HParams:
   batch = tuple(int(b) for b in batch_shape)
   obs_size = int(spec.obs_size)
   action_dim = int(np.shape(spec.action_table)[1])
-  vectors = {"state_bandwidth": (obs_size, "obs_size"), "action_bandwidth": (action_dim, "action dimensions")}
+  vectors = {"state_bandwidth": (obs_size, f"observation dimension of {spec.name}"),
+             "action_bandwidth": (action_dim, f"action dimension of {spec.name}, the action table's width")}
   for name, value in zip(HParams._fields, hparams):
     shape = tuple(getattr(value, "shape", None) if hasattr(value, "shape") else np.shape(value))
     if shape[:len(batch)] != batch:
-      raise ValueError(f"{name} has shape {list(shape)}: its leading axes must be the batch shape {list(batch)}")
+      raise ValueError(f"hparams.{name} has shape {list(shape)}: its leading axes must be the batch shape {list(batch)}")
     per_run = shape[len(batch):]
     if name in vectors:
       size, what = vectors[name]
       if per_run not in ((), (size,)):
-        raise ValueError(f"{name} has shape {list(per_run)} per run: allowed a scalar or [{size}] "
-                         f"(one per {what} of {spec.name})")
+        raise ValueError(f"hparams.{name} has shape {list(per_run)} per run: allowed a scalar or [{size}] "
+                         f"(one per {what})")
     elif per_run != ():
-      raise ValueError(f"{name} has shape {list(per_run)} per run: allowed a scalar (sweep values with a grid "
-                       f"or a batch, not a vector in one run)")
+      raise ValueError(f"hparams.{name} has shape {list(per_run)} per run: allowed a scalar (sweep values with a "
+                       f"grid or jax.vmap over a batch, not a vector in one run)")
   return hparams
 
 
