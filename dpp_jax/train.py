@@ -36,6 +36,19 @@ learner's recursion can produce (`target_divergence`, `Learner.target_range`).
 For progress reporting and checkpointing, `make_trainer` exposes the same loop as
 `init` + `run(state, hparams, num_iterations)` chunks: running chunks back to back
 gives exactly the arrays of one `train` call.
+
+What is checked before anything compiles (one-line errors naming the argument):
+  - `make_trainer` / `make_train`: the environment (`env.check_env`, one traced reset and
+    step), the learner against it (`check_learner_env`), and the run's memory
+    (`resources.check_learner_run_fits`; ``check_memory=False`` skips it, ``memory_limit``
+    sets the bytes it may use);
+  - `Trainer.init` / `train`: the key and each hyperparameter's shape against the
+    environment (`hparams.check_hparams_shapes`), and concrete values
+    (`hparams.validate_hparams`);
+  - `Trainer.run`: the same, and the state against this trainer (`check_state`).
+Shapes are static, so the entry checks also run inside `jax.jit` (on tracers) and per run
+inside `jax.vmap`. Traced values cannot be checked on the host: the metric
+``invalid_hparams`` carries them, and `hparams.raise_if_invalid(metrics)` raises on it.
 """
 
 from __future__ import annotations
@@ -52,8 +65,8 @@ from dpp_jax import operators
 from dpp_jax.batching import every_run
 from dpp_jax.buffer import (Buffer, Transitions, buffer_add, buffer_init, buffer_valid_mask, masked_mean, newest_rows,
                             quarantine)
-from dpp_jax.env import Env
-from dpp_jax.hparams import HParams, check_positive_int, hparams_violations, validate_hparams
+from dpp_jax.env import Env, EnvSpec, check_env
+from dpp_jax.hparams import HParams, check_hparams_shapes, check_positive_int, hparams_violations, validate_hparams
 from dpp_jax.learners.base import CapacityPlan, Learner, policy_snapshot
 
 
@@ -376,7 +389,12 @@ def loop_iteration(loop: Loop, hparams: HParams, state: TrainState, _=None):
 
 
 def loop_init(loop: Loop, key, hparams: HParams) -> TrainState:
-  """A run's state before iteration 0, with the keeping options' carries."""
+  """A run's state before iteration 0, with the keeping options' carries.
+
+  Raises ValueError (before tracing goes further) for a key that is not one PRNG key or
+  hyperparameters whose shapes do not fit the environment (`check_hparams_shapes`)."""
+  check_key(key)
+  check_hparams_shapes(hparams, loop.env.spec)
   state = initial_state(loop.learner, key, hparams, loop.buffer_capacity, loop.env.spec.obs_size)
   if loop.config.keep_best:
     state = state._replace(best=initial_best(loop.learner, state.learner_state))
@@ -392,9 +410,12 @@ def loop_run(loop: Loop, state: TrainState, hparams: HParams, num_iterations: in
 
   Raises ValueError when the state's iteration is concrete and the run would pass the
   T iterations whose samples the buffer was sized for (their rows would overwrite the
-  last ones)."""
+  last ones), for hyperparameters whose shapes do not fit the environment, and for a state
+  that is not one of this trainer's (`check_loop_state`)."""
+  check_hparams_shapes(hparams, loop.env.spec)
   validate_hparams(hparams)
   check_positive_int("num_iterations", num_iterations)
+  check_loop_state(loop, state, hparams)
   if not isinstance(state.iteration, jax.core.Tracer):
     done = int(np.max(np.asarray(state.iteration)))
     if done + num_iterations > loop.config.iterations:
@@ -496,13 +517,284 @@ def trainer_of(loop: Loop, config: Any = None) -> Trainer:
                  train=functools.partial(loop_train, loop), config=loop.config if config is None else config)
 
 
-def make_trainer(env: Env, learner: Learner, config: TrainConfig, env_params: Any = None, **hooks) -> Trainer:
+def make_trainer(env: Env, learner: Learner, config: TrainConfig, env_params: Any = None, *,
+                 check_memory: bool = True, memory_limit: int | None = None, **hooks) -> Trainer:
   """Builds `init`, `run` and `train` for one environment, learner and static config;
   keyword `hooks` are `make_loop`'s (``eval_params``, ``collect``, ``evaluate``,
-  ``add_to_buffer``, ``buffer_capacity``)."""
-  return trainer_of(make_loop(env, learner, config, env_params, **hooks))
+  ``add_to_buffer``, ``buffer_capacity``).
+
+  Before returning, and before anything compiles, `check_loop` checks the environment
+  (`env.check_env`), the learner against it (`check_learner_env`) and one run's memory
+  (`resources.check_learner_run_fits`).
+
+  Args:
+    check_memory: refuse a run whose estimated arrays alone exceed the available memory
+      (default True). False skips the estimate: for a device whose memory the estimate
+      cannot see, or a run you know fits.
+    memory_limit: the bytes a run may use (default: `resources.available_bytes()`, the
+      device's free memory or the host's MemAvailable).
+
+  Raises:
+    TypeError / ValueError: one line naming what does not fit (module docstring).
+  """
+  loop = make_loop(env, learner, config, env_params, **hooks)
+  check_loop(loop, check_memory=check_memory, memory_limit=memory_limit, default_params=env_params is None)
+  return trainer_of(loop)
 
 
-def make_train(env: Env, learner: Learner, config: TrainConfig, env_params: Any = None, **hooks):
-  """`train(key, hparams) -> (TrainState, metrics)` for one env, learner and config."""
-  return make_trainer(env, learner, config, env_params, **hooks).train
+def make_train(env: Env, learner: Learner, config: TrainConfig, env_params: Any = None, *,
+               check_memory: bool = True, memory_limit: int | None = None, **hooks):
+  """`train(key, hparams) -> (TrainState, metrics)` for one env, learner and config
+  (`make_trainer(...).train`, with its checks and arguments)."""
+  return make_trainer(env, learner, config, env_params, check_memory=check_memory, memory_limit=memory_limit,
+                      **hooks).train
+
+
+# Entry checks --------------------------------------------------------------------------------
+
+
+def _shape(x) -> tuple[int, ...]:
+  return tuple(int(d) for d in np.shape(x))
+
+
+def check_key(key, name: str = "key") -> None:
+  """ValueError unless `key` is one PRNG key: raw uint32 [2] (`jax.random.PRNGKey`) or a
+  typed key [] (`jax.random.key`). Works on tracers (per run under `jax.vmap`)."""
+  dtype = getattr(key, "dtype", None)
+  if dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
+    if _shape(key) == ():
+      return
+  elif _shape(key) == (2,) and dtype == jnp.uint32:
+    return
+  raise ValueError(f"{name} has shape {list(_shape(key))} and dtype {dtype}: allowed one PRNG key "
+                   "(jax.random.PRNGKey(seed), uint32 [2], or jax.random.key(seed)); for a batch of runs "
+                   "jax.vmap over the keys")
+
+
+def _bound_spec_shapes(learner: Learner):
+  """(obs_size, action table shape) of the environment a library learner was built for,
+  read from the static spec its functions are bound to (a `KernelSpec`; the RBF grid of a
+  `LinearSpec` / `LocalSpec`; the `EnvSpec` of a deep learner), or None."""
+  fn = learner.preferences
+  bound = list(getattr(fn, "args", ())) + list(getattr(fn, "keywords", {}).values())
+  for item in bound:
+    for candidate in (item, getattr(item, "grid", None)):
+      if isinstance(candidate, EnvSpec):
+        return candidate.obs_size, tuple(candidate.action_table.shape)
+      if hasattr(candidate, "obs_size") and hasattr(candidate, "action_table"):
+        try:
+          return int(candidate.obs_size), _shape(np.asarray(candidate.action_table))
+        except (TypeError, ValueError):
+          continue
+  return None
+
+
+def check_bound_spec(learner: Learner, spec: EnvSpec) -> None:
+  """The static half of `check_learner_env` (no tracing): a library learner's bound spec
+  (`_bound_spec_shapes`) has the environment's observation size and action table shape."""
+  if not isinstance(learner, Learner):
+    raise TypeError(f"learner must be a dpp_jax.Learner, got {type(learner).__name__}")
+  table = tuple(spec.action_table.shape)
+  bound = _bound_spec_shapes(learner)
+  if bound is not None and bound != (spec.obs_size, table):
+    obs_size, learner_table = bound
+    raise ValueError(f"learner {learner.name} was built for observations [{obs_size}] and an action table "
+                     f"{list(learner_table)}, env {spec.name} has [{spec.obs_size}] and {list(table)}: build the "
+                     f"learner from this env's spec ({learner.name}(env.spec, ...))")
+
+
+def check_learner_env(learner: Learner, spec: EnvSpec) -> None:
+  """Raises when `learner` was built for another environment than `spec`'s.
+
+  A library learner binds the spec it was built for: its observation size and action
+  table shape [A, d_a] must be the environment's. Any learner (a custom one too) is then
+  traced with `jax.eval_shape` (nothing compiles): `init`, and `preferences` on one
+  observation [obs_size], which must give [A] values.
+
+  Raises:
+    TypeError: `learner` is not a `Learner`.
+    ValueError: one line naming the learner, the environment and the shapes that differ.
+  """
+  check_bound_spec(learner, spec)
+  dtype = jnp.result_type(float)
+  scalar = jax.ShapeDtypeStruct((), dtype)
+  hparams = HParams(*[scalar] * len(HParams._fields))
+  obs = jax.ShapeDtypeStruct((spec.obs_size,), dtype)
+  key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+  try:
+    out = jax.eval_shape(lambda k, h, o: learner.preferences(learner.init(k, h), h, o), key, hparams, obs)
+  except Exception as e:  # any tracing error of the learner's own code: reported with its first line
+    first = (str(e).strip().splitlines() or [""])[0]
+    raise ValueError(f"learner {learner.name} does not run on env {spec.name}: preferences(state, hparams, "
+                     f"obs [{spec.obs_size}]) cannot be traced ({type(e).__name__}: {first})") from e
+  if not hasattr(out, "shape") or _shape(out) != (spec.num_actions,):
+    raise ValueError(f"learner {learner.name} gives preferences of shape {list(_shape(out))} for one observation "
+                     f"[{spec.obs_size}] of env {spec.name}: expected [{spec.num_actions}] (one per action)")
+
+
+# `check_env` traces the environment; a trainer is often rebuilt for the same environment
+# (one per test, per study cell), so the default parameters' check is kept per environment
+# object (hashable by value) and dtype.
+_CHECKED_ENVS: dict = {}
+
+
+def _check_env_once(env: Env, params: Any, default: bool) -> None:
+  try:
+    key = (env, str(jnp.result_type(float))) if default else None
+    hash(key)
+  except TypeError:
+    key = None
+  if key is not None and key in _CHECKED_ENVS:
+    return
+  check_env(env, params)
+  if key is not None:
+    if len(_CHECKED_ENVS) > 64:
+      _CHECKED_ENVS.clear()
+    _CHECKED_ENVS[key] = True
+
+
+def check_loop(loop: Loop, *, check_memory: bool = True, memory_limit: int | None = None,
+               default_params: bool = False) -> None:
+  """`make_trainer`'s checks of a `Loop`, all before anything compiles: the learner's
+  bound spec against the environment's (`check_bound_spec`), one run's memory
+  (`resources.check_learner_run_fits`, unless `check_memory` is False; `memory_limit`:
+  the bytes available, default what the device reports), the environment
+  (`env.check_env`) on its exploration and test parameters (`default_params`: they are
+  ``env.default_params()``, whose check is kept per environment), then the learner traced
+  on it (`check_learner_env`)."""
+  spec = getattr(loop.env, "spec", None)
+  if not isinstance(spec, EnvSpec):
+    raise TypeError(f"env.spec must be a dpp_jax.EnvSpec, got {type(spec).__name__}")
+  if not isinstance(check_memory, bool):
+    raise ValueError(f"check_memory must be True or False, got {check_memory!r}")
+  if memory_limit is not None and (isinstance(memory_limit, bool) or not isinstance(memory_limit, (int, np.integer))
+                                   or memory_limit <= 0):
+    raise ValueError(f"memory_limit={memory_limit!r} is out of range: allowed a number of bytes > 0, or None")
+  check_bound_spec(loop.learner, spec)
+  if check_memory:
+    from dpp_jax.resources import check_learner_run_fits
+
+    check_learner_run_fits(spec, loop.learner, loop.config, buffer_capacity=loop.buffer_capacity,
+                           available=None if memory_limit is None else int(memory_limit))
+  _check_env_once(loop.env, loop.params, default=default_params)
+  if loop.eval_params is not loop.params:
+    check_env(loop.env, loop.eval_params)
+  check_learner_env(loop.learner, spec)
+
+
+# The state against the trainer ----------------------------------------------------------------
+
+
+def _abstract(x):
+  return jax.ShapeDtypeStruct(_shape(x), jnp.result_type(x))
+
+
+def _expected_state(loop: Loop, key, hparams: HParams) -> TrainState:
+  """The shapes of `loop_init`'s state (`jax.eval_shape`), without the stopping
+  protocol's held metrics (they would trace a whole iteration): ``held`` is its
+  ``stopped`` flag only."""
+
+  def build(k, h):
+    state = initial_state(loop.learner, k, h, loop.buffer_capacity, loop.env.spec.obs_size)
+    if loop.config.keep_best:
+      state = state._replace(best=initial_best(loop.learner, state.learner_state))
+    return state
+
+  state = jax.eval_shape(build, _abstract(key), jax.tree.map(_abstract, hparams))
+  if loop.config.stop_at_success:
+    state = state._replace(held=jax.ShapeDtypeStruct((), jnp.bool_))
+  return state
+
+
+def check_loop_state(loop: Loop, state, hparams: HParams, batch: tuple[int, ...] = ()) -> None:
+  """ValueError unless `state` is a `TrainState` of this loop (per run, with `batch`
+  leading axes): the learner state, buffer, iteration counter and best policy must have
+  this trainer's tree structure, shapes and dtypes (a state of another capacity, buffer
+  size, learner or environment is refused, naming the first leaf that differs)."""
+  if not isinstance(state, TrainState):
+    raise TypeError(f"state must be a TrainState (trainer.init's), got {type(state).__name__}")
+  config = loop.config
+  for field, option, wanted in (("best", "keep_best", config.keep_best),
+                                ("held", "stop_at_success", config.stop_at_success)):
+    present = getattr(state, field) is not None
+    if present != wanted:
+      raise ValueError(f"state.{field} is {'set' if present else 'None'}, this trainer's TrainConfig.{option}={wanted}: "
+                       f"a state of a trainer with {option}={present}")
+  iteration_shape = _shape(state.iteration)
+  if iteration_shape != tuple(batch):
+    if not batch and len(iteration_shape) == 1:
+      raise ValueError(f"state holds a batch of {iteration_shape[0]} runs (state.iteration has shape "
+                       f"{list(iteration_shape)}), this call runs one: jax.vmap(trainer.run, in_axes=(0, 0, None)) "
+                       "runs one per row")
+    raise ValueError(f"state.iteration has shape {list(iteration_shape)}: expected {list(batch)} (one counter per run)")
+  per_run_key = jax.tree.map(lambda x: jax.ShapeDtypeStruct(_shape(x)[len(batch):], jnp.result_type(x)), state.key)
+  per_run_hp = jax.tree.map(lambda x: jax.ShapeDtypeStruct(_shape(x)[len(batch):], jnp.result_type(x)), hparams)
+  try:
+    check_key(per_run_key, "state.key")
+  except ValueError:
+    raise ValueError(f"state.key has shape {list(_shape(state.key))}: allowed one PRNG key per run "
+                     f"(batch {list(batch)})") from None
+  expected = _expected_state(loop, per_run_key, per_run_hp)
+  for field in ("learner_state", "buffer", "iteration", "best"):
+    _compare_tree(f"state.{field}", getattr(state, field), getattr(expected, field), batch)
+  if state.held is not None:
+    _compare_tree("state.held.stopped", state.held.stopped, expected.held, batch)
+
+
+def _compare_tree(name: str, got, expected, batch: tuple[int, ...]) -> None:
+  got_def, want_def = jax.tree_util.tree_structure(got), jax.tree_util.tree_structure(expected)
+  if got_def != want_def:
+    raise ValueError(f"{name} has the structure {got_def}, this trainer's is {want_def}: a state of another "
+                     "learner or trainer")
+  paths = jax.tree_util.tree_flatten_with_path(expected)[0]
+  for (path, want), leaf in zip(paths, jax.tree_util.tree_leaves(got)):
+    shape, dtype = _shape(leaf), jnp.result_type(leaf)
+    wanted = tuple(batch) + tuple(want.shape)
+    if shape == wanted and dtype == want.dtype:
+      continue
+    where = f"{name}{jax.tree_util.keystr(path)}"
+    hint = "a state of another trainer (another capacity, buffer size T·I·J, learner or environment)"
+    if shape[1:] == wanted and not batch:
+      hint = f"a batch of {shape[0]} runs: jax.vmap(trainer.run, in_axes=(0, 0, None)) runs one per row"
+    elif shape[:len(batch)] != tuple(batch):
+      hint = f"its leading axes must be the runs' {list(batch)}, those of hparams"
+    raise ValueError(f"{where} has shape {list(shape)} and dtype {dtype}, this trainer's is {list(wanted)} and "
+                     f"{want.dtype}: {hint}")
+
+
+def loop_of(trainer_or_train) -> Loop | None:
+  """The `Loop` a `Trainer` (or `make_train`'s `train`) was built from, or None for one
+  built otherwise."""
+  fn = getattr(trainer_or_train, "run", trainer_or_train)
+  args = getattr(fn, "args", ())
+  return args[0] if args and isinstance(args[0], Loop) else None
+
+
+def check_state(trainer: Trainer, state, hparams: HParams) -> None:
+  """Checks a state and its hyperparameters against `trainer`, before a (vmapped) run.
+
+  A batched state (a sweep's: ``state.iteration`` of shape [B]) needs hyperparameters with
+  the same B leading every leaf; each run's state must be one of this trainer's
+  (`check_loop_state`), and the hyperparameters' shapes must fit its environment. What
+  `Trainer.run` does per run, once for the whole batch; `train_with_checkpoints` and a
+  resumed run call it on a restored state.
+
+  Raises:
+    ValueError: one line naming the leaf, its shape and the expected one.
+  """
+  loop = loop_of(trainer)
+  if loop is None:
+    return
+  if not isinstance(state, TrainState):
+    raise TypeError(f"state must be a TrainState (trainer.init's), got {type(state).__name__}")
+  batch = _shape(state.iteration)
+  if len(batch) > 1:
+    raise ValueError(f"state.iteration has shape {list(batch)}: allowed [] (one run) or [B] (a batch of runs)")
+  if not isinstance(hparams, HParams):
+    raise TypeError(f"hparams must be dpp_jax.HParams, got {type(hparams).__name__}")
+  for field, value in zip(HParams._fields, hparams):
+    if batch and _shape(value)[:1] != batch:
+      raise ValueError(f"hparams.{field} has shape {list(_shape(value))}, the state holds {batch[0]} run(s): "
+                       f"every hyperparameter needs the leading axis [{batch[0]}] (one value per run)")
+  check_hparams_shapes(hparams, loop.env.spec, batch_shape=batch)
+  check_loop_state(loop, state, hparams, batch)
