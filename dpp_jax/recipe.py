@@ -17,8 +17,8 @@ from typing import Any, NamedTuple
 import jax
 
 from dpp_jax.env import RECOMMENDED, Env, Recipe, unknown_recipe
-from dpp_jax.hparams import HParams
-from dpp_jax.learners import GRID_ALGOS, KERNEL_ALGOS, Learner, make_learner
+from dpp_jax.hparams import HParams, check_hparams_shapes, validate_hparams
+from dpp_jax.learners import GRID_ALGOS, KERNEL_ALGOS, LEARNERS, Learner, make_learner
 from dpp_jax.train import TrainConfig
 
 
@@ -86,6 +86,12 @@ def from_recipe(env: Env, recipe: Recipe | str = RECOMMENDED, *, algo: str | Non
     `Setup(learner, config, hparams)`. `hparams` holds Python floats: `make_sweep` batches
     them, ``hparams.as_arrays()`` makes one run's.
 
+  Raises:
+    ValueError: before any learner is traced, one line for an unknown learner, a
+      hyperparameter that is not an `HParams` field, out of range or of a shape that does
+      not fit `env` (`check_hparams_shapes`), a learner option its constructor does not
+      take, or T, I, J out of range.
+
   Warns:
     UserWarning: the recipe was chosen in float64 (`Recipe.x64`) and x64 is off.
   """
@@ -94,14 +100,22 @@ def from_recipe(env: Env, recipe: Recipe | str = RECOMMENDED, *, algo: str | Non
   if not isinstance(recipe, Recipe):
     raise TypeError(f"recipe must be a Recipe or a recipe name, got {type(recipe).__name__}")
   algo = recipe.algo if algo is None else algo
-  learner = build_learner(env, algo, learner_options(recipe, algo))
-  config = TrainConfig(iterations=recipe.iterations, rollouts=recipe.rollouts,
-                       steps=env.spec.horizon if recipe.steps is None else recipe.steps,
-                       keep_best=recipe.keep_best, stop_at_success=recipe.stop_at_success)
+  if not isinstance(algo, str) or algo not in LEARNERS:
+    raise ValueError(f"unknown algo {algo!r}; available: {', '.join(LEARNERS)}")
   unknown = sorted(set(recipe.hparams) - set(HParams._fields))
   if unknown:
     raise ValueError(f"recipe hparams {unknown} are not HParams fields ({', '.join(HParams._fields)})")
   hparams = HParams(**recipe.hparams)
+  validate_hparams(hparams, dtype="float64" if recipe.x64 else None)  # an x64 recipe is run in float64
+  check_hparams_shapes(hparams, env.spec)
+  options = learner_options(recipe, algo)
+  try:
+    learner = build_learner(env, algo, options)
+  except TypeError as e:  # an option the learner's constructor does not take
+    raise ValueError(f"recipe learner options {sorted(options)} for {algo}: {e}") from e
+  config = TrainConfig(iterations=recipe.iterations, rollouts=recipe.rollouts,
+                       steps=env.spec.horizon if recipe.steps is None else recipe.steps,
+                       keep_best=recipe.keep_best, stop_at_success=recipe.stop_at_success)
   if recipe.x64 and not jax.config.jax_enable_x64:
     warnings.warn(f"this recipe for {env.spec.name} was chosen in float64 and x64 is off; float32 rounding changes "
                   "what it learns (jax.config.update('jax_enable_x64', True) before building, or dpp-train --x64)",

@@ -121,7 +121,8 @@ def make_sweep(base: HParams, seeds: Iterable[int], grid: Mapping[str, Sequence[
     spec: the environment's `EnvSpec`, if known: bandwidth lengths are checked against
       it (`check_hparams_shapes`).
     learner: the `Learner` the sweep is for, if known: a grid over a field it does not
-      read (`Learner.hparam_fields`, `learners.base.check_swept_fields`) is refused.
+      read (`Learner.hparam_fields`, `learners.base.check_swept_fields`) is refused, and
+      with `spec` too, a learner built for another environment (`train.check_bound_spec`).
 
   Raises:
     ValueError: unknown field, a field `learner` does not read, empty list, duplicate
@@ -136,6 +137,10 @@ def make_sweep(base: HParams, seeds: Iterable[int], grid: Mapping[str, Sequence[
       raise ValueError(f"hyperparameter {name!r} has an empty list of values")
   if learner is not None:
     check_swept_fields(learner, grid)
+    if spec is not None:
+      from dpp_jax.train import check_bound_spec
+
+      check_bound_spec(learner, spec)
   seeds = check_seeds(seeds)
   if not isinstance(base, HParams):
     raise TypeError(f"base must be dpp_jax.HParams, got {type(base).__name__}")
@@ -159,17 +164,47 @@ def make_sweep(base: HParams, seeds: Iterable[int], grid: Mapping[str, Sequence[
   return Sweep(keys=keys, hparams=hparams, seeds=np.asarray(run_seeds), grid=rows, host_hparams=hp_np)
 
 
-def run_sweep(train, sweep: Sweep, *, shard: bool = False, devices=None):
+def run_sweep(train, sweep: Sweep, *, shard: bool = False, devices=None, check_memory: bool = True,
+              memory_limit: int | None = None):
   """`jax.jit(jax.vmap(train))` over the sweep's runs. Returns (states, metrics [B, T]).
 
   With ``shard=True`` (or a list of `devices`), the batch axis is split over the devices
   (default: all of them) by `dpp_jax.sharding.run_sharded_sweep`; the results are the same.
   The sweep was validated by `make_sweep` (values, seeds, and shapes when it had the
-  env's spec); `train` does not carry the spec, so shapes are not checked again here.
+  env's spec). For a `train` of `make_train`, before anything compiles: every leaf of
+  the hyperparameters needs the sweep's leading [B] and a shape that fits the environment
+  (`check_hparams_shapes`), and the B runs' estimated memory must fit
+  (`resources.check_learner_run_fits`, per device when sharded; ``check_memory=False``
+  skips it, ``memory_limit`` sets the bytes available, as in `make_trainer`).
   """
+  if not isinstance(sweep, Sweep):
+    raise TypeError(f"sweep must be a dpp_jax.Sweep (make_sweep's), got {type(sweep).__name__}")
+  _check_sweep_for(train, sweep, shard or devices is not None, devices, check_memory, memory_limit)
   if shard or devices is not None:
     return run_sharded_sweep(train, sweep, devices)
   return jax.jit(jax.vmap(train))(sweep.keys, sweep.hparams)
+
+
+def _check_sweep_for(train, sweep: Sweep, sharded: bool, devices, check_memory: bool, memory_limit) -> None:
+  """`run_sweep`'s checks of a `make_train` train (a train built otherwise is not checked)."""
+  from dpp_jax.train import loop_of
+
+  loop = loop_of(train)
+  if loop is None:
+    return
+  check_hparams_shapes(sweep.hparams, loop.env.spec, batch_shape=(sweep.size,))
+  if not check_memory:
+    return
+  from dpp_jax.resources import check_learner_run_fits
+
+  runs = sweep.size
+  used = list(devices) if devices is not None else jax.devices()
+  if sharded and used[0].platform != "cpu":  # CPU devices of one process share the host's memory
+    runs = -(-runs // len(used))
+  check_learner_run_fits(loop.env.spec, loop.learner, loop.config, runs=runs, buffer_capacity=loop.buffer_capacity,
+                         available=memory_limit,
+                         hint="lower T, I, J, the learner's sizes or the sweep's runs, or pass "
+                              "run_sweep(..., check_memory=False) to skip this check")
 
 
 def timed_sweep(train, sweep: Sweep, *, on_compiled: Callable[[float], None] | None = None):
