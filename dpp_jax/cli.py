@@ -14,7 +14,8 @@ does not match the settings.
 Everything that can be checked is checked before anything compiles (exit 2, one line
 ``dpp-train: error: ...``): hyperparameters in the run's dtype (float32 unless x64),
 their shapes against the environment, seeds (uint32), empty or duplicate list items,
-flags that do not apply to the chosen environment, the estimated memory against what is
+flags that do not apply to the chosen environment, hyperparameter flags the chosen learner
+does not read, the estimated memory (`resources.learner_run_bytes`) against what is
 available, that ``--out`` and ``--checkpoint-dir`` are writable directories, and that
 ``--out`` holds no earlier run's metrics.csv (``--overwrite`` replaces it).
 """
@@ -42,10 +43,10 @@ import numpy as np  # noqa: E402
 from dpp_jax import checkpoint as ckpt  # noqa: E402
 from dpp_jax import learners as learner_registry  # noqa: E402
 from dpp_jax.hparams import HParams, check_hparams_shapes  # noqa: E402
-from dpp_jax.learners.base import check_swept_fields  # noqa: E402
+from dpp_jax.learners.base import LOOP_FIELDS, check_swept_fields  # noqa: E402
 from dpp_jax.recipe import build_learner, learner_options as recipe_learner_options, recipe_names, recipe_of  # noqa: E402
 from dpp_jax.progress import LinePrinter, ProgressBar, wants_bar  # noqa: E402
-from dpp_jax.resources import check_run_fits  # noqa: E402
+from dpp_jax.resources import check_learner_run_fits  # noqa: E402
 from dpp_jax.outputs import metrics_rows, plot_learning_curves, write_csv, write_json  # noqa: E402
 from dpp_jax.sweep import SEED_LIMIT, make_sweep  # noqa: E402
 from dpp_jax.train import DIVERGENCE_FACTOR, TrainConfig, make_trainer  # noqa: E402
@@ -125,12 +126,6 @@ def _check_outputs(args) -> None:
     if args.resume and not os.path.isdir(args.checkpoint_dir):
       raise ValueError(f"--resume: no checkpoint in {os.path.abspath(args.checkpoint_dir)} (no such directory)")
     _probe_directory("checkpoint-dir", args.checkpoint_dir)
-
-
-def _learner_capacity(learner):
-  """C of the learner's C × C Gram matrix (dictionary, active set, dual solver), or None."""
-  capacity = getattr(learner.config, "capacity", None)
-  return capacity if isinstance(capacity, int) and not isinstance(capacity, bool) else None
 
 
 def _recipe_line(env_name: str, env, name: str) -> str:
@@ -291,6 +286,23 @@ def learner_options(args, env, recipe, train_cfg) -> dict:
   return options
 
 
+MEMORY_HINT = ("lower --iterations/--rollouts/--steps, --capacity (the grid learners: --rbf-per-dim, "
+               "--active-capacity) or the number of runs")
+
+
+def _check_read_flags(learner, args) -> None:
+  """ValueError for a hyperparameter flag the learner never reads (its value would be
+  ignored silently); a grid over one is refused by `check_swept_fields` before this."""
+  if learner.hparam_fields is None:
+    return
+  used = set(learner.hparam_fields) | set(LOOP_FIELDS)
+  for flag, field in HPARAM_FLAGS.items():
+    values = getattr(args, field)
+    if values is not None and field not in used:
+      raise ValueError(f"--{flag} {','.join(f'{v:g}' for v in values)}: {learner.name} does not read {field} "
+                       f"(it reads {', '.join(sorted(used))}); the flag would be ignored")
+
+
 class _Run(NamedTuple):
   """What one `dpp-train` call trains, built and checked before anything compiles."""
 
@@ -337,8 +349,8 @@ def _prepare(args, argv) -> _Run:
     raise ValueError(f"unknown algo {args.algo!r}; available: {', '.join(learner_registry.LEARNERS)}")
   learner = build_learner(env, args.algo, learner_options(args, env, recipe, train_cfg))
   check_swept_fields(learner, grid)
-  check_run_fits(train_cfg.iterations, train_cfg.rollouts, train_cfg.steps, env.spec.obs_size,
-                 capacity=_learner_capacity(learner), runs=sweep.size)
+  _check_read_flags(learner, args)
+  check_learner_run_fits(env.spec, learner, train_cfg, runs=sweep.size, hint=MEMORY_HINT)
   _check_outputs(args)
   return _Run(recipe, train_cfg, sweep, env, learner)
 
