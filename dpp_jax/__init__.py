@@ -15,8 +15,8 @@ from dpp_jax.dictionary import (
   dictionary_init,
   dictionary_insert,
 )
-from dpp_jax.env import Env, EnvSpec, Recipe
-from dpp_jax.hparams import HParams, validate_hparams
+from dpp_jax.env import Env, EnvShapes, EnvSpec, Recipe, check_env
+from dpp_jax.hparams import HParams, check_hparams_shapes, raise_if_invalid, validate_hparams
 from dpp_jax.kernels import gaussian_kernel, gaussian_kernel_matrix
 from dpp_jax.learners import (
   KDPPConfig,
@@ -41,9 +41,11 @@ from dpp_jax.operators import (
 from dpp_jax.checkpoint import Checkpointer, train_with_checkpoints
 from dpp_jax.host import GymnasiumHostEnv, HostEnv, HostLoopError, HostTrainer, make_host_trainer
 from dpp_jax.recipe import Setup, from_recipe, recipe_of
+from dpp_jax.resources import check_learner_run_fits, learner_run_bytes
 from dpp_jax.sharding import batch_mesh, gather_to_host, run_sharded_sweep, shard_runs
 from dpp_jax.sweep import Sweep, make_sweep, run_sweep, select_run
-from dpp_jax.train import TrainConfig, Trainer, TrainState, make_train, make_trainer, rollout
+from dpp_jax.train import (TrainConfig, Trainer, TrainState, check_learner_env, check_state, make_train, make_trainer,
+                           rollout)
 
 try:
   __version__ = importlib.metadata.version("dpp-jax")
@@ -58,6 +60,11 @@ __all__ = [
   "Buffer",
   "buffer_add",
   "buffer_init",
+  "check_env",
+  "check_hparams_shapes",
+  "check_learner_env",
+  "check_learner_run_fits",
+  "check_state",
   "Checkpointer",
   "configure_cpu",
   "dictionary_features",
@@ -65,6 +72,7 @@ __all__ = [
   "dictionary_insert",
   "dpp_target",
   "Env",
+  "EnvShapes",
   "EnvSpec",
   "gather_to_host",
   "gaussian_kernel",
@@ -86,12 +94,14 @@ __all__ = [
   "klspe",
   "klspi",
   "Learner",
+  "learner_run_bytes",
   "make_host_trainer",
   "make_learner",
   "make_sweep",
   "make_train",
   "make_trainer",
   "operators",
+  "raise_if_invalid",
   "Recipe",
   "recipe_of",
   "rollout",
