@@ -19,8 +19,8 @@ import numpy as np
 
 from dpp_jax.checkpoint import Checkpointer, NonFiniteError, nonfinite_runs, state_step
 from dpp_jax.checkpoint.store import batch_size
-from dpp_jax.hparams import HParams, check_positive_int, raise_for_violations
-from dpp_jax.train import Trainer, TrainState
+from dpp_jax.hparams import HParams, check_positive_int, raise_if_invalid
+from dpp_jax.train import Trainer, TrainState, check_state
 
 
 class ProgressInfo(NamedTuple):
@@ -144,6 +144,7 @@ def train_with_checkpoints(
     RunResult(state, metrics [total] (or [B, total]), seconds [total], saved_step).
   """
   chunk, total, start, batched = _check_run_args(trainer, state, total_iterations, chunk, checkpointer, meta, on_nan)
+  check_state(trainer, state, hparams)  # a state of B runs needs hyperparameters of B runs, one line
   axis = 1 if batched else 0
   history, times = _prior_history(metrics, seconds, start, axis, need_metrics=checkpointer is not None)
   offset = times[-1] if times and np.isfinite(times[-1]) else 0.0
@@ -206,7 +207,7 @@ def _run_chunk(trainer: Trainer, state: TrainState, hparams: HParams, n: int, ba
   state, out = _compiled_chunk(trainer.run, n, batched, donate)(state, hparams)
   chunk_metrics = {k: np.asarray(v) for k, v in jax.device_get(out).items()}
   if "invalid_hparams" in chunk_metrics:
-    raise_for_violations(chunk_metrics)
+    raise_if_invalid(chunk_metrics)
   return state, chunk_metrics
 
 

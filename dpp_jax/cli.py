@@ -546,7 +546,11 @@ def _train_and_report(args, run: _Run) -> int:
       enable_compilation_cache(args.compile_cache)
     except OSError as e:  # an unwritable cache slows the run down, it does not stop it
       print(f"dpp-train: warning: no compilation cache ({e}); compiling afresh", file=sys.stderr)
-  trainer = make_trainer(run.env, run.learner, run.train_cfg)
+  try:
+    trainer = make_trainer(run.env, run.learner, run.train_cfg, check_memory=False)  # _prepare checked all runs
+  except (ValueError, TypeError) as e:
+    print(f"dpp-train: error: {e}", file=sys.stderr)
+    return 2
   try:
     chunk, checkpointer, meta, resumed = _setup_checkpoints(args, run.env, run.learner, trainer, run.train_cfg,
                                                             run.sweep)

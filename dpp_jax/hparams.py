@@ -290,9 +290,6 @@ def raise_if_invalid(metrics, key: str = "invalid_hparams") -> None:
                    f"checked in {dtype}: finite, in range, not subnormal): {ranges}")
 
 
-# The earlier name, used by `dpp_jax.checkpoint`.
-raise_for_violations = raise_if_invalid
-
 
 def check_hparams_shapes(hparams: HParams, spec, batch_shape=()) -> HParams:
   """Raises ValueError naming a field whose shape does not fit the environment `spec`.

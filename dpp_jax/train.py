@@ -373,7 +373,7 @@ def learn(loop: Loop, hparams: HParams, state: TrainState):
   rows, valid = newest_rows(buffer, batch.action.shape[0])  # the batch as the buffer holds it
   metrics = iteration_metrics(fit_metrics, test_reward, batch, spec, state.iteration, rows, valid)
   # Traced hyperparameters cannot be checked before the call; the mask flags them in the
-  # metrics (`hparams.raise_for_violations`; `train_with_checkpoints` raises on it).
+  # metrics (`hparams.raise_if_invalid`; `train_with_checkpoints` raises on it).
   metrics["invalid_hparams"] = hparams_violations(hparams)
   best = state.best
   if loop.config.keep_best:

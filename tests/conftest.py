@@ -41,18 +41,32 @@ import pytest  # noqa: E402
 
 SLOW = os.environ.get("DPP_JAX_SLOW_TESTS") == "1"
 
+# The integration tier: files whose tests train whole runs, drive the command line,
+# checkpoint and resume, compile MJX models or run the study scripts end to end. The rest is
+# the quick tier (`pytest -m "not integration"`): the numerics and checks on tiny shapes,
+# every operator against its reference. CI runs both (README, "Tests").
+INTEGRATION_FILES = frozenset({
+  "test_bench_numpy.py", "test_bottle_cap.py", "test_boundary.py", "test_buckets.py", "test_cap_study.py",
+  "test_cap_tune.py", "test_checkpoint.py", "test_checkpoint_lock.py", "test_checkpoint_policy.py", "test_cli.py",
+  "test_deep_dpp.py", "test_deep_dpp_study.py", "test_finger.py", "test_finger_study.py", "test_host.py",
+  "test_keep_learned.py", "test_kdpp.py", "test_klspi.py", "test_linear.py", "test_linear_study.py", "test_ludpp.py",
+  "test_notebooks.py", "test_pam.py", "test_pendulum.py", "test_primitives.py", "test_quarantine.py", "test_reacher.py",
+  "test_recipes.py", "test_reliability.py", "test_render_hand.py", "test_roofline.py", "test_sharding.py",
+  "test_studies.py", "test_success.py", "test_train.py", "test_train_program.py", "test_loop_meaning.py",
+})
+
 
 def pytest_collection_modifyitems(config, items):
-  """Tests marked `slow` (the study scripts' end-to-end runs, the notebooks' executions,
-  rendering: 15-20 minutes of this 2-core CPU between them) run only with
-  ``DPP_JAX_SLOW_TESTS=1``. The quick tier, what CI runs, keeps every operator's test
-  against its reference; README "Tests" gives both commands and their times."""
+  """Marks the integration tier (`INTEGRATION_FILES`), and skips tests marked `slow` (the
+  study scripts' end-to-end runs, the notebooks' executions, rendering) unless
+  ``DPP_JAX_SLOW_TESTS=1``."""
   del config
-  if SLOW:
-    return
+  integration = pytest.mark.integration
   skip = pytest.mark.skip(reason="slow tier: DPP_JAX_SLOW_TESTS=1 runs it")
   for item in items:
-    if "slow" in item.keywords:
+    if item.path.name in INTEGRATION_FILES:
+      item.add_marker(integration)
+    if "slow" in item.keywords and not SLOW:
       item.add_marker(skip)
 
 

@@ -17,7 +17,7 @@ from dpp_jax import checkpoint as ck
 from dpp_jax import cli
 from dpp_jax.chunked import train_with_checkpoints
 from dpp_jax.hparams import (
-  HParams, check_hparams_shapes, hparams_violations, raise_for_violations, validate_hparams, violation_fields)
+  HParams, check_hparams_shapes, hparams_violations, raise_if_invalid, validate_hparams, violation_fields)
 from dpp_jax.learners import kdpp
 from dpp_jax.resources import check_run_fits, estimate_run_bytes
 from dpp_jax.sweep import make_sweep
@@ -93,14 +93,14 @@ def test_hparams_violations_under_jit_name_the_field(field, value, allowed):
   assert mask.dtype == jnp.int32 and mask.shape == ()
   assert violation_fields(mask) == [field]
   with pytest.raises(ValueError, match=rf"invalid hyperparameter\(s\) {field} .*{field}: allowed {allowed}"):
-    raise_for_violations(mask)
+    raise_if_invalid(mask)
   assert int(jax.jit(hparams_violations)(HParams().as_arrays())) == 0
-  raise_for_violations(jax.jit(hparams_violations)(HParams().as_arrays()))  # no error
+  raise_if_invalid(jax.jit(hparams_violations)(HParams().as_arrays()))  # no error
 
 
 def test_a_jitted_train_with_a_bad_eta_is_caught_by_the_traced_mask():
   """`jax.jit(train)` skips validate_hparams (tracers) and runs; the mask computed in the
-  same program flags it, per run under vmap, and raise_for_violations names eta and the run."""
+  same program flags it, per run under vmap, and raise_if_invalid names eta and the run."""
   env = LineWorld()
   trainer = make_trainer(env, kdpp(env.spec, capacity=8), TrainConfig(iterations=2, rollouts=1, steps=4))
 
@@ -111,17 +111,17 @@ def test_a_jitted_train_with_a_bad_eta_is_caught_by_the_traced_mask():
   bad = HParams(eta=-1.0).as_arrays()
   metrics = jax.jit(train_checked)(jax.random.PRNGKey(0), bad)  # runs silently ...
   with pytest.raises(ValueError, match=r"eta .*eta: allowed eta > 0"):  # ... unless the mask is read
-    raise_for_violations(metrics)
+    raise_if_invalid(metrics)
   hp = jax.tree.map(lambda v: jnp.stack([v, v]), HParams().as_arrays())._replace(
     gamma=jnp.asarray([0.9, 1.5], jnp.result_type(float)))
   keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(2, dtype=jnp.uint32))
   metrics = jax.jit(jax.vmap(train_checked))(keys, hp)
   assert metrics["invalid_hparams"].shape == (2, 2)
   with pytest.raises(ValueError, match=r"gamma in run\(s\) \[1\].*0 < gamma < 1"):
-    raise_for_violations(metrics)
+    raise_if_invalid(metrics)
   assert hparams_violations(hp, batch_ndim=1).tolist() == [0, 1 << HParams._fields.index("gamma")]
   with pytest.raises(KeyError, match="invalid_hparams"):
-    raise_for_violations({"test_reward": metrics["test_reward"]})
+    raise_if_invalid({"test_reward": metrics["test_reward"]})
 
 
 def test_train_with_checkpoints_stops_on_the_mask_before_saving(tmp_path):

@@ -111,15 +111,15 @@ def test_invalid_hparams_raise_before_tracing():
 
 
 def test_invalid_hparams_under_jit_are_flagged_in_the_metrics():
-  from dpp_jax.hparams import raise_for_violations
+  from dpp_jax.hparams import raise_if_invalid
 
   train = _train(cfg=TrainConfig(iterations=2, rollouts=2, steps=10))
   _, m = jax.jit(train)(jax.random.PRNGKey(0), HP._replace(eta=-1.0, gamma=1.5).as_arrays())
   with pytest.raises(ValueError, match="eta") as err:
-    raise_for_violations(m)
+    raise_if_invalid(m)
   assert "gamma" in str(err.value)
   _, ok = jax.jit(train)(jax.random.PRNGKey(0), HP.as_arrays())
-  raise_for_violations(ok)  # a valid run passes
+  raise_if_invalid(ok)  # a valid run passes
 
 
 def test_diverged_flags_targets_far_outside_the_dpp_range():
