@@ -3,6 +3,7 @@
   python scripts/execute_notebooks.py                        # every notebooks/*.ipynb, outputs written in place
   python scripts/execute_notebooks.py notebooks/eaip.ipynb   # only these
   python scripts/execute_notebooks.py --smoke --check        # what tests/test_notebooks.py runs
+  python scripts/execute_notebooks.py --check                # full size: the stored numbers reproduce
 
 Each notebook runs in a fresh kernel of the Python running this script (a temporary
 kernelspec whose argv is sys.executable, so another environment's `python3` kernel is never
@@ -15,7 +16,10 @@ Without --check the outputs are written into the notebook, with metadata["dpp_ja
 {source_sha256 (of all code cells' sources), executed (UTC), machine, jax, seconds, smoke}.
 With --check a copy is executed (the file is never written) and the committed outputs are
 checked to be current: every code cell executed, at the full size, from the sources they were
-recorded with (editing a cell without re-executing fails). Exits non-zero on a cell error,
+recorded with (editing a cell without re-executing fails); at the full size the fresh run's
+printed numbers must also equal the stored ones within `RTOL` (seconds excluded: they are the
+machine's), so a library change that moves a notebook's results fails the check instead of
+leaving stale numbers in it. Exits non-zero on a cell error,
 a kernel that is not this interpreter, or stale outputs. The outputs are those of the dpp_jax
 the kernel imports: with the editable install, this working tree, uncommitted edits included.
 
@@ -43,6 +47,9 @@ from jupyter_client.kernelspec import KernelSpecManager
 from jupyter_client.manager import KernelManager
 
 NOTEBOOK_DIR = pathlib.Path(__file__).resolve().parent.parent / "notebooks"
+RTOL = 1e-3  # printed numbers of a fresh full-size run against the stored ones
+_NUMBER = re.compile(r"-?\d+(?:\.\d+)?(?:e[-+]?\d+)?")
+_SECONDS = re.compile(r"-?\d+(?:\.\d+)? ?s\b")
 KERNEL_NAME = "python3"  # the notebooks' kernelspec name; resolved to this interpreter only
 META_KEY = "dpp_jax"
 _PROBE = (
@@ -72,6 +79,25 @@ def stale_reasons(nb):
   if meta.get("smoke"):
     reasons.append("the outputs are the tiny smoke size")
   return reasons
+
+
+def printed_numbers(nb) -> list[list[float]]:
+  """Per code cell, the numbers its stream outputs print, without the seconds."""
+  cells = []
+  for cell in nb.cells:
+    if cell.cell_type == "code":
+      text = "".join(o.get("text", "") for o in cell.get("outputs", []) if o.get("output_type") == "stream")
+      cells.append([float(x) for x in _NUMBER.findall(_SECONDS.sub("", text))])
+  return cells
+
+
+def number_differences(stored, fresh) -> list[str]:
+  """Cells whose printed numbers differ beyond `RTOL` between two executions."""
+  out = []
+  for i, (a, b) in enumerate(zip(printed_numbers(stored), printed_numbers(fresh))):
+    if len(a) != len(b) or any(abs(x - y) > RTOL * max(abs(x), abs(y), 1.0) for x, y in zip(a, b)):
+      out.append(f"code cell {i} prints other numbers than stored")
+  return out
 
 
 def machine():
@@ -152,6 +178,9 @@ def run(path, smoke, check, timeout):
     problems.append(f"the kernel ran {probe['executable']}, not {sys.executable}")
   if not os.path.samefile(probe["cwd"], NOTEBOOK_DIR):
     problems.append(f"the kernel ran in {probe['cwd']}, not {NOTEBOOK_DIR}")
+  if check and not smoke:
+    problems += [f"{d}: the stored outputs do not reproduce; run python scripts/execute_notebooks.py {path}"
+                 for d in number_differences(committed, nb)]
   size = "smoke size" if smoke else "full size"
   print(f"{path}: executed at the {size} in {seconds:.1f} s (kernel {probe['executable']}, jax {probe['jax']})")
   if not check and not problems:

@@ -111,7 +111,7 @@ for s in "$@"; do
                       --angles relative --regularizer sigma2 --prior zero,mean --eta-explore 0.01,0.03 \
                       --action-bandwidth 1,11.43 --state-bandwidth 0.7,1 --tol 0.05,0.2 --sigma 0.1,0.001 --seeds 10 \
                       --json /tmp/res/reading_screen.jsonl ;;
-    # The state kernel's width with TOL (docs/results/chapter5.md, "The state kernel's width"): choosing seeds
+    # The state kernel's width with TOL (docs/lab/chapter5_reading_study.md, "Per n: the state kernel's width"): choosing seeds
     # 0–9, the thesis reading at 10 DOF with absolute angles; RHO_OFFSET=100 repeats the chosen row fresh.
     # RHO_TAG names the log of one row, so several rows can run in one call (the rows append to one .jsonl).
     reading_rho_s) stage reading_rho_s${RHO_TAG:-} 560 python3 -m scripts.studies.reading_study --algos kdpp --dofs "${RHO_DOFS:-10}" \

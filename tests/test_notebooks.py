@@ -93,3 +93,26 @@ def test_notebook_executes(path):
   assert proc.returncode == 0, f"{path.name}: {log}"
   assert f"{path}: executed at the smoke size" in proc.stdout and f"{path}: ok" in proc.stdout, log
   assert "KeyboardInterrupt" not in proc.stderr, f"{path.name}: the kernel was interrupted: {log}"
+
+
+def test_number_differences_ignore_seconds_and_catch_a_moved_result():
+  """The full-size check's comparison: the same numbers with other timings pass, a success
+  rate that moved fails."""
+  check = runpy.run_path(str(SCRIPT), run_name="execute_notebooks")
+
+  def nb(text):
+    cell = nbformat.v4.new_code_cell("print()")
+    cell.outputs = [nbformat.v4.new_output("stream", name="stdout", text=text)]
+    return nbformat.v4.new_notebook(cells=[cell])
+
+  stored = nb("compiled and ran 50 iterations in 16.5 s\nsuccess ever 50% -4.10\n")
+  assert check["number_differences"](stored, nb("compiled and ran 50 iterations in 31.0 s\nsuccess ever 50% -4.10\n")) == []
+  assert check["number_differences"](stored, nb("compiled and ran 50 iterations in 16.5 s\nsuccess ever 75% -4.10\n"))
+
+
+@pytest.mark.slow  # the notebooks at their full size, 1-3 min each
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+def test_notebook_numbers_reproduce(path):
+  proc = subprocess.run([sys.executable, str(SCRIPT), "--check", str(path)], cwd=ROOT, capture_output=True, text=True,
+                        timeout=RUN_TIMEOUT_S)
+  assert proc.returncode == 0, f"{path.name}: {proc.stdout}\n{proc.stderr[-5000:]}"

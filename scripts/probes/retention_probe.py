@@ -5,7 +5,7 @@ scripts/studies/reading_study.py), replays each run's final greedy test and prin
 success ever and at the last iteration, the period of the cycle the test ends in
 (`results.final_cycle`: 1 standing still, 2 a move and its reverse), its last reward and
 the actions it uses; then the share of final tests, succeeding or not, that end in each
-period (docs/results/chapter5.md, "Why the greedy policy loses a success").
+period (docs/lab/chapter5_reading_study.md, "Why the greedy policy loses a success").
 
   python -m scripts.probes.retention_probe --dof 2 --angles absolute --seeds 20
 """

@@ -6,7 +6,7 @@ eqs. 5.1–5.3: ridge σ², the kernel on the raw radian increments).
 `thesis-literal`: the same stated values under the literal reading of Alg. 4: the
 regulariser σ²·N and unit bandwidths on the library's action encoding (increments / 0.0875).
 
-`reading`: the reading study's rows (docs/results/chapter5.md, "The reading study"), chosen
+`reading`: the reading study's rows (docs/lab/chapter5_reading_study.md, "The reading study"), chosen
 with absolute angles at n ≤ 5 and relative ones from 10 (`reading_angles`): the history the
 recommended recipe grew from, kept so its rows reproduce.
 

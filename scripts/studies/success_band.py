@@ -48,7 +48,7 @@ class Row(NamedTuple):
   sources: tuple[Source, ...]
 
 
-# The rows of docs/results/chapter5.md ("Beside the thesis", "Per n", "Float64 on the `reading` rows",
+# The rows of docs/lab/chapter5_reading_study.md ("Beside the thesis", "Per n", "Float64 on the `reading` rows",
 # the C = 2048 and pivot-floor rows) and docs/reference/performance.md (the session-17 Fig. 5.2 grid)
 # whose per-run metrics are stored.
 READING = "reading preset (λ = σ², zero prior)"
