@@ -62,9 +62,17 @@ def test_step_equals_base_inner_steps_by_hand(built):
       a = int(np.argmin((err * err).sum(1)))
       ref, r_ref = base_step(bp, ref, a)
     state, r = step(params, state, k)
-    np.testing.assert_array_equal(np.asarray(state.theta), np.asarray(ref.theta))
-    np.testing.assert_array_equal(np.asarray(state.end_effector), np.asarray(ref.end_effector))
-    assert float(r) == float(r_ref)  # the reward of the last inner step
+    # Two programs (env.step's scan against base.step per inner step, its action picked in
+    # NumPy) agree to float32 rounding only, which differs with the CPU (FMA, threads). A
+    # diagonal move ties two base actions exactly (which joint goes first); rounding may
+    # break the tie either way and reach the same θ by the other order. So: 16 float32 ulps
+    # at 1.0 (8 at |θ| = π, ≈ 1.9e-6 rad; links are 1/n m, so the same in metres for the end
+    # effector). A wrong inner action is off by a whole increment, 0.0875 rad.
+    tol = 16 * np.finfo(np.float32).eps
+    np.testing.assert_allclose(np.asarray(state.theta), np.asarray(ref.theta), rtol=0, atol=tol)
+    np.testing.assert_allclose(np.asarray(state.end_effector), np.asarray(ref.end_effector), rtol=0, atol=tol)
+    # the reward of the last inner step, −c‖p − target‖²: p's error amplified by 2/‖p − target‖
+    np.testing.assert_allclose(float(r), float(r_ref), rtol=1e-5)
 
 
 def test_primitives_land_on_their_net_displacement(built):
@@ -101,6 +109,7 @@ def test_out_of_range_action_runs_the_zero_move(built):
   s1, _ = jax.jit(env.step)(params, s0, 24)
   for bad in (-1, 25):
     s2, _ = jax.jit(env.step)(params, s1, bad)
+    # bit-equal by construction: every inner step picks the stop action, θ + 0.0 = θ
     np.testing.assert_array_equal(np.asarray(s2.theta), np.asarray(s1.theta))
 
 
