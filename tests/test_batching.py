@@ -7,6 +7,7 @@ import numpy as np
 from dpp_jax.batching import uniform_cond
 
 # Branches told apart by their values (in use they agree wherever the shortcut is taken).
+# Small integer-valued floats: x ± y is exact, so the tests below compare bit for bit.
 SHORTCUT = lambda x, y: {"out": x + y}  # noqa: E731
 GENERAL = lambda x, y: {"out": x - y}  # noqa: E731
 

@@ -171,7 +171,7 @@ def test_mjx_contacts_and_touch_match_mujoco_c():
   touch_x = np.asarray(dx.sensordata)
   # Same zones touched; magnitudes differ because MJX spreads the pair's force over more
   # contact points with their own soft-constraint impedance (measured: MJX 2.31 N, C 1.88 N).
-  np.testing.assert_array_equal(touch_x > 1e-3, touch_c > 1e-3)
+  np.testing.assert_array_equal(touch_x > 1e-3, touch_c > 1e-3)  # flags: touched zones read > 0.1, others 0
   np.testing.assert_allclose(touch_x, touch_c, rtol=0.3, atol=1e-3)
   assert touch_c.max() > 0.1  # pressed: non-zero
   # Apart (start pose): no contact, all touch zero in both engines.

@@ -44,6 +44,7 @@ def test_resize_is_exact_both_ways():
   assert 0 < size < 30
   small = resize_state(state, size + 2)
   assert small.gram.shape == (size + 2, size + 2)
+  # bit-equal by construction: a slice and a pad
   jax.tree.map(np.testing.assert_array_equal, resize_state(small, 32), state)
 
 
@@ -78,7 +79,7 @@ def test_bucketed_runs_equal_full_capacity(x64, algo, overrides):
   # Iteration 0 overflows bucket 2 and is repeated; 8 and 32 hold the rest.
   assert sizes[:, 0].max() > 2 and sizes.max() > 8, sizes
   np.testing.assert_array_equal(m_bucketed["dictionary_size"], sizes)
-  np.testing.assert_array_equal(bucketed.dictionary.points, full.dictionary.points)
+  np.testing.assert_array_equal(bucketed.dictionary.points, full.dictionary.points)  # copies of the samples
   np.testing.assert_array_equal(bucketed.dictionary.chol.shape, full.dictionary.chol.shape)
   np.testing.assert_allclose(bucketed.dictionary.chol, full.dictionary.chol, atol=1e-12)
   np.testing.assert_allclose(bucketed.alpha, full.alpha, rtol=1e-8, atol=1e-8 * np.abs(full.alpha).max())

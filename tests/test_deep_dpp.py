@@ -215,6 +215,7 @@ def test_checkpoint_resume_is_bit_exact_with_the_optimiser_state(tmp_path):
   assert int(restored.state.learner_state.opt_state.count[0]) == 3 * 20  # Adam's count came back
   result = ck.train_with_checkpoints(trainer, restored.state, sweep.hparams, 6, 3, fresh, meta=meta,
                                      metrics=restored.metrics, seconds=restored.seconds)
+  # Exact: the library's promise on the CPU (docs/checkpoints.md, "Resume is exact").
   _assert_trees_equal(straight, result.state)
   for name, value in straight_metrics.items():
     np.testing.assert_array_equal(result.metrics[name], np.asarray(value), err_msg=name)

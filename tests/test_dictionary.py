@@ -69,7 +69,7 @@ def _check_against_reference(d, ref_points, capacity, atol):
   size = int(d.size)
   assert size == len(ref_points)
   np.testing.assert_array_equal(d.mask, np.arange(capacity) < size)
-  np.testing.assert_array_equal(d.points[:size], ref_points)
+  np.testing.assert_array_equal(d.points[:size], ref_points)  # bit-equal by construction: copies of the candidates
   chol = np.asarray(d.chol, np.float64)
   ref_chol = np.linalg.cholesky(np_kernel(ref_points, ref_points, RHO))
   np.testing.assert_allclose(chol[:size, :size], ref_chol, atol=atol)

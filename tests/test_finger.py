@@ -304,7 +304,7 @@ def test_bad_inputs_clamp_never_nan():
   bad = jnp.asarray([-1, 81, 2**30, -(2**30), 500, -81], jnp.int32)
   bad_actions = jnp.broadcast_to(bad, (B, T))
   states_bad, r_bad, _ = _rollouts(params, _batch(state), bad_actions)
-  np.testing.assert_array_equal(r_bad, r_hold)
+  np.testing.assert_array_equal(r_bad, r_hold)  # bit-equal by construction: one program, the same valve commands
   # Extreme pressures in the state and negative rates in the params.
   wild = _batch(state)._replace(pressure=jnp.asarray(
     [[1e12, -1e12, 0.0, 5e5]] * B, jnp.float32))

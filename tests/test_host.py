@@ -126,6 +126,7 @@ def test_exception_mid_rollout_discards_the_iteration_and_resumes_exactly(line):
   env.fail_at = None
   state, rest = host.run(error.state, HP)
   assert rest["iteration"].tolist() == list(range(2, CFG.iterations))
+  # bit-equal by construction: the same host-side programs on the same state
   np.testing.assert_array_equal(rest["test_reward"], full["test_reward"][2:])
   np.testing.assert_array_equal(state.buffer.data.obs, full_state.buffer.data.obs)
 

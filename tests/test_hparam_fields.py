@@ -57,7 +57,7 @@ def test_declared_fields_are_the_ones_that_change_a_run(name):
   base = outcome(BASE)
   for field, value in MOVED.items():
     moved = outcome(BASE._replace(**{field: value}))
-    changed = not np.array_equal(base, moved)
+    changed = not np.array_equal(base, moved)  # bit-equal by construction when unread: one program
     assert changed == (field in learner.hparam_fields), (name, field)
 
 

@@ -260,7 +260,7 @@ def test_next_state_rows_reuse_the_next_row_exactly_where_it_is_the_next_state(x
     chained = np.r_[np.all(np.asarray(rows.next_obs[:-1]) == np.asarray(rows.obs[1:]), axis=1), False]
     assert 80 - chained.sum() == 8 + len(broken)
     for r in range(80):
-      if gathered and chained[r]:
+      if gathered and chained[r]:  # bit-equal by construction: a gathered copy of the marker row
         np.testing.assert_array_equal(k_t[r], k_mark[r + 1])
         np.testing.assert_array_equal(f_t[r], f_mark[r + 1])
       else:

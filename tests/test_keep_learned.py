@@ -45,12 +45,19 @@ def test_stopping_protocol_holds_the_state_from_the_first_success_on(plain):
   first = np.argmax(success, axis=1)
   stopped = np.asarray(held["stopped"])
   for r, k in enumerate(first):
-    # Up to and including the first success the run is the free run, bit for bit.
-    for name in ("test_reward", "dictionary_size", "bellman_error"):
-      np.testing.assert_array_equal(np.asarray(held[name])[r, : k + 1], np.asarray(free[name])[r, : k + 1])
+    # Up to and including the first success the run is the free run. The two are two
+    # programs (the hold adds selects), which XLA may fuse, and so round, differently on
+    # another CPU: sizes exactly, floats to 1e-4 relative (~840 float32 ulps, what the fits'
+    # solves make of a last-bit difference); a changed sample or fit moves them by O(1).
+    np.testing.assert_array_equal(np.asarray(held["dictionary_size"])[r, : k + 1],
+                                  np.asarray(free["dictionary_size"])[r, : k + 1])
+    for name in ("test_reward", "bellman_error"):
+      np.testing.assert_allclose(np.asarray(held[name])[r, : k + 1], np.asarray(free[name])[r, : k + 1],
+                                 rtol=1e-4, atol=1e-6, err_msg=name)
     # After it, the metrics of the success iteration repeat and the flag says so.
     assert not stopped[r, : k + 1].any() and stopped[r, k + 1 :].all()
-    np.testing.assert_array_equal(np.asarray(held["test_reward"])[r, k:], np.asarray(free["test_reward"])[r, k])
+    # bit-equal by construction: the held iterations copy the success iteration's value
+    np.testing.assert_array_equal(np.asarray(held["test_reward"])[r, k:], np.asarray(held["test_reward"])[r, k])
     np.testing.assert_array_equal(np.asarray(held["iteration"])[r], np.arange(CFG.iterations))
   # Success at the last iteration is then success at some iteration (the thesis's statistic).
   np.testing.assert_array_equal(np.asarray(held["success"])[:, -1], success.any(axis=1))
@@ -76,10 +83,18 @@ def test_best_snapshot_is_the_running_best_and_its_policy_scores_it(plain):
   _, free = plain
   state, best = _run(dataclasses.replace(CFG, keep_best=True))
   for name in free:  # learning itself is unchanged
-    np.testing.assert_array_equal(np.asarray(best[name]), np.asarray(free[name]), err_msg=name)
+    # Two programs (the snapshot adds work XLA may fuse with the fit's): integers and flags
+    # exactly, floats to 1e-4 relative as in the test above.
+    got, want = np.asarray(best[name]), np.asarray(free[name])
+    if np.issubdtype(want.dtype, np.floating):
+      np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6, err_msg=name)
+    else:
+      np.testing.assert_array_equal(got, want, err_msg=name)
   reward = np.asarray(free["test_reward"])
-  np.testing.assert_array_equal(np.asarray(best["best_test_reward"]), np.maximum.accumulate(reward, axis=1))
-  np.testing.assert_array_equal(np.asarray(best["best_iteration"])[:, -1], np.argmax(reward, axis=1))
+  # bit-equal by construction: the running best and its iteration against this run's own rewards
+  own = np.asarray(best["test_reward"])
+  np.testing.assert_array_equal(np.asarray(best["best_test_reward"]), np.maximum.accumulate(own, axis=1))
+  np.testing.assert_array_equal(np.asarray(best["best_iteration"])[:, -1], np.argmax(own, axis=1))
   # The snapshot (no Gram, no factor) replays the best test: a greedy rollout from it
   # scores the best reward again.
   assert state.best.policy.gram.shape[-2:] == (1, 1)
@@ -89,7 +104,7 @@ def test_best_snapshot_is_the_running_best_and_its_policy_scores_it(plain):
     traj, _ = rollout(ENV, ENV.default_params(), lambda o: LEARNER.preferences(policy, hp, o),
                       jax.random.PRNGKey(0), CFG.steps, greedy=True)
     np.testing.assert_allclose(float(traj.reward[-1]), reward[r].max(), rtol=1e-6)
-  np.testing.assert_array_equal(np.asarray(best["best_success"])[:, -1], np.asarray(free["success"]).any(axis=1))
+  np.testing.assert_array_equal(np.asarray(best["best_success"])[:, -1], np.asarray(best["success"]).any(axis=1))
 
 
 def test_both_options_resume_from_a_checkpoint_bit_exactly(tmp_path):
@@ -105,6 +120,8 @@ def test_both_options_resume_from_a_checkpoint_bit_exactly(tmp_path):
   assert restored.step == 5
   result = ck.train_with_checkpoints(trainer, restored.state, sweep.hparams, 10, 5, fresh, meta=meta,
                                      metrics=restored.metrics, seconds=restored.seconds)
+  # Exact: the library's promise on the CPU (docs/checkpoints.md, "Resume is exact": a restored
+  # run continued in chunks equals one straight `trainer.run`).
   for a, b in zip(jax.tree.leaves(straight), jax.tree.leaves(result.state)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
   for name, value in straight_metrics.items():

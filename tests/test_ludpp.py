@@ -44,7 +44,10 @@ def test_active_set_insert_dedupes_keeps_order_and_never_overwrites():
 def _np_nearest(grid, obs, act, num):
   """Brute force: the `num` centres with the smallest Σ‖Δ‖²/ξ² (largest φ), per sample."""
   phi = _np_phi(grid, obs, act)
-  return [set(np.argsort(-row)[:num].tolist()) for row in phi]
+  # A stable sort: ties are exact here (action 0 lies as far from the action centres −1 and
+  # +1), and the library's `lax.top_k` takes the lower index; NumPy's default sort orders
+  # ties by the CPU's instruction set (its AVX-512 path is another algorithm).
+  return [set(np.argsort(-row, kind="stable")[:num].tolist()) for row in phi]
 
 
 CASES = [("sadpp", "iteration", "active"), ("sadpp", "iteration", "residual"),

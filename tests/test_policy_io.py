@@ -59,7 +59,7 @@ def test_one_run_round_trips_with_its_metrics_and_meta(trained, tmp_path):
   ours = greedy_trajectory(ENV, params, policy.learner, policy.learner_state, policy.hparams, 6)
   theirs = greedy_trajectory(ENV, params, LEARNER, state.learner_state, select_run(SWEEP.hparams, 1), 6)
   assert ours["obs"].shape == (7, 1) and ours["action"].shape == (6,)
-  for k in ours:
+  for k in ours:  # bit-equal by construction: one program on the restored (bit-equal) state
     np.testing.assert_array_equal(ours[k], theirs[k])
   episode = record_episode(ENV, params, 6, 0, policy.learner, policy.learner_state, policy.hparams)
   np.testing.assert_array_equal(episode.actions, ours["action"])

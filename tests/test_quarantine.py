@@ -9,7 +9,8 @@ inject one bad value at one step of one iteration (tests/toy_env.py: `nan_collec
   - ``quarantined`` is 1 in that iteration and 0 in every other, ``nan`` never rises;
   - the later fits are accepted (the weights move after the bad iteration and stay finite);
   - the bad value never enters a computation: a NaN reward and an +inf next observation
-    in the same row give bit for bit the same run (the row is dropped whole either way);
+    in the same row give the same run (the row is dropped whole either way; the same
+    samples bit for bit, the floats computed from them to rounding: two programs);
   - a kernel dictionary never holds a non-finite point.
 """
 
@@ -94,7 +95,9 @@ def test_masked_mean_is_jnp_mean_when_nothing_is_masked():
   mean, masked = jax.jit(jnp.mean), jax.jit(masked_mean)
   for n in (7, 60, 300, 4096):
     x = jnp.asarray(rng.normal(size=n) * 10, jnp.float32)
-    assert mean(x) == masked(x, jnp.ones(n, bool))  # bit for bit
+    # Exact: masked_mean's documented promise (dpp_jax/buffer.py): the select is the identity
+    # and the factor N / #mask is exactly 1, so it is jnp.mean's reduction of the same values.
+    assert mean(x) == masked(x, jnp.ones(n, bool))
   x = jnp.asarray([1.0, jnp.nan, 3.0])
   assert float(masked(x, jnp.asarray([True, False, True]))) == 2.0
   assert np.isnan(float(masked(x, jnp.zeros(3, bool))))  # no valid entry: NaN, not 0
@@ -125,15 +128,27 @@ def test_a_nan_sample_is_quarantined_and_learning_goes_on(name):
     assert np.isfinite(np.asarray(dictionary.points)).all() and np.isfinite(np.asarray(dictionary.chol)).all()
 
   # The bad value never enters a computation: +inf in the row's next_obs instead of a NaN
-  # reward quarantines the same row, and the whole run is the same bit for bit.
+  # reward quarantines the same row, and the whole run is the same. The two hooks make two
+  # programs, which XLA may fuse, and so round, differently on another CPU: integers, flags
+  # and the stored samples exactly, other floats to 1e-4 relative (~840 float32 ulps, what
+  # the fits' solves make of a last-bit difference). A bad value that entered would leave a
+  # NaN or inf (`last` is finite, checked above), and a changed sample or fit moves O(1).
+  def same(a, b, err_msg=""):
+    a, b = np.asarray(a), np.asarray(b)
+    if np.issubdtype(a.dtype, np.floating):
+      np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6, err_msg=err_msg)
+    else:
+      np.testing.assert_array_equal(a, b, err_msg=err_msg)
+
   _, other, m_other = _two_halves(learner, nan_collect(BAD_ITERATION, BAD_ROW, "next_obs", float("inf")))
   for a, b in zip(jax.tree.leaves(last), jax.tree.leaves(other)):
-    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    same(a, b)
+  # bit-equal by construction: the samples (the same actions; a line-world step is one
+  # rounded addition, its reward products of it; the bad row zeroed)
+  for field in ("obs", "reward", "next_obs"):
+    np.testing.assert_array_equal(getattr(last.buffer.data, field), getattr(other.buffer.data, field), err_msg=field)
   for k in m:
-    if k == "explore_reward":  # jnp.mean of the raw batch: the two hooks' programs sum it in other orders
-      np.testing.assert_allclose(m[k], m_other[k], rtol=1e-6)
-    else:
-      np.testing.assert_array_equal(m[k], m_other[k], err_msg=k)
+    same(m[k], m_other[k], err_msg=k)
 
 
 def test_a_nan_candidate_never_enters_the_dictionary_and_the_replay_repeats_the_run():

@@ -424,6 +424,7 @@ def test_jit_vmap_batch_matches_unbatched(n, kinematics):
     np.testing.assert_allclose(new.theta[i], s1.theta, atol=1e-7)
     np.testing.assert_allclose(new.end_effector[i], s1.end_effector, atol=1e-6)
     np.testing.assert_allclose(r[i], r1, rtol=1e-5, atol=1e-5)
+    # bit-equal by construction: θ' = clip(θ + Δ) is one rounding in any program
     np.testing.assert_array_equal(obs[i], env.observe(params, s1))
 
 

@@ -12,9 +12,12 @@ def test_band_curves_match_numpy_percentiles_and_skip_nan():
   out = band_curves({"test_reward": reward, "other": reward}, ("test_reward", "missing"))
   assert set(out) == {"test_reward"}
   column = np.delete(reward[:, 1], 2)
-  assert out["test_reward"]["mean"][1] == np.mean(column)
-  assert out["test_reward"]["p10"][1] == np.percentile(column, 10)
-  assert out["test_reward"]["p90"][3] == np.percentile(reward[:, 3], 90)
+  # NaN-aware reductions along an axis against plain ones of a column: two NumPy code paths,
+  # so to float64 rounding (4 ulps); skipping the NaN wrongly would give NaN or another mean.
+  rtol = 4 * np.finfo(np.float64).eps
+  np.testing.assert_allclose(out["test_reward"]["mean"][1], np.mean(column), rtol=rtol)
+  np.testing.assert_allclose(out["test_reward"]["p10"][1], np.percentile(column, 10), rtol=rtol)
+  np.testing.assert_allclose(out["test_reward"]["p90"][3], np.percentile(reward[:, 3], 90), rtol=rtol)
   picked = band_curves({"test_reward": reward}, ("test_reward",), index=[0, 3])
   np.testing.assert_allclose(picked["test_reward"]["mean"], reward[[0, 3]].mean(0))
 

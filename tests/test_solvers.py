@@ -86,6 +86,8 @@ def test_masked_solve_leaves_a_well_posed_system_bit_exact():
   sol = solvers.masked_solve(g, b, None, 0.1)
   plain = solvers.spd_solve(g + 0.1 * jnp.eye(5), b)
   assert float(sol.jitter) == 0.0
+  # Exact: the solver's promise (dpp_jax/solvers.py: a level-0 solve that succeeds is the
+  # unjittered solve, op for op).
   np.testing.assert_array_equal(np.asarray(sol.x), np.asarray(plain))
 
 

@@ -67,13 +67,15 @@ def test_timed_sweep_and_chunks_run_the_same_program_as_run_sweep():
   compiled = []
   _, metrics, seconds = timed_sweep(train, sweep, on_compiled=compiled.append)
   assert compiled == [seconds["compile_s"]] and seconds["run_s"] >= 0
-  np.testing.assert_array_equal(metrics["test_reward"], expected)
+  np.testing.assert_array_equal(metrics["test_reward"], expected)  # bit-equal by construction: the same program
   run, compile_s = compile_chunked(train, sweep, 1)
   assert compile_s > 0
   for i in range(3):
     _, part, call_s = run(i)
     assert isinstance(part["test_reward"], np.ndarray) and call_s >= 0
-    np.testing.assert_array_equal(part["test_reward"], expected[i:i + 1])
+    # A batch of 1 against one of 3 is another program: a 3-term cumsum of positive values
+    # to 4 float32 ulps (relative) whatever XLA fuses into it.
+    np.testing.assert_allclose(part["test_reward"], expected[i:i + 1], rtol=4 * np.finfo(np.float32).eps)
 
 
 def test_compile_programs_compiles_each_lowering_and_reports_its_seconds():
@@ -101,6 +103,7 @@ def test_planned_sweep_splits_what_does_not_fit_and_returns_the_same_runs():
   # Everything fits: one compile, one call.
   _, metrics, info = planned_sweep(big_state_train, sweep, available=10 * whole["peak_estimate"], where="test")
   assert (info["plan"].chunk, info["plan"].calls, info["plan"].compiles) == (7, 1, 1)
+  # bit-equal by construction: one call of 7 runs is the program `expected` came from
   np.testing.assert_array_equal(metrics["test_reward"], expected["test_reward"])
   # A third of it: split into calls of at most 3 runs, the last one padded; the same results.
   lines = []
@@ -112,6 +115,7 @@ def test_planned_sweep_splits_what_does_not_fit_and_returns_the_same_runs():
   # Another batch size may vectorise the sum differently: equal to rounding.
   np.testing.assert_allclose(metrics["test_reward"], expected["test_reward"], rtol=1e-6)
   assert kept.shape == (4, 256, 256)
+  # bit-equal by construction: each state entry is one rounded product of the same draw
   np.testing.assert_array_equal(kept, np.asarray(states)[:4])
 
 

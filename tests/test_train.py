@@ -63,8 +63,16 @@ def test_chunked_run_equals_one_train_call():
   state = trainer.init(key, hp)
   state, first = run(state, hp, 3)
   state, second = run(state, hp, 5)
+  # Two programs: `jax.jit(trainer.train)` compiles `init` into the run and may round some
+  # floats' last bits otherwise (docs/checkpoints.md; chunked `run` calls against one `run`
+  # are the exact case, tests/test_checkpoint.py). Integers and flags exactly, floats to 1e-4
+  # relative (~840 float32 ulps, what the fits' solves make of a last-bit difference).
   for name in whole:
-    np.testing.assert_array_equal(np.concatenate([first[name], second[name]]), whole[name], err_msg=name)
+    got, want = np.concatenate([first[name], second[name]]), np.asarray(whole[name])
+    if np.issubdtype(want.dtype, np.floating):
+      np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6, err_msg=name)
+    else:
+      np.testing.assert_array_equal(got, want, err_msg=name)
 
 
 def test_kdpp_learns_the_line_world():
