@@ -173,15 +173,12 @@ def test_a_checkpoint_of_an_older_version_restores_and_continues_exactly(tmp_pat
     assert again.step == 4 and again.metrics["quarantined"].shape == (2, 4)
   # Continued by today's code: bit-exact against the same continuation without a checkpointer.
   # Against a run from the start only to float rounding: the saved iterations were computed
-  # on another CPU, whose vector width and FMA round the factor's last bits differently. The
-  # fits' solves pass that on normwise, so each leaf to 1e-4 of its largest entry (a CPU
-  # without FMA measured 1.4e-4 absolute on a weight of 0.6 in a vector reaching 13).
+  # on another CPU, whose vector width rounds the factor's last bits differently.
   plain = ck.train_with_checkpoints(V0_TRAINER, restored.state, SWEEP.hparams, 4, 2, metrics=restored.metrics)
   _assert_trees_equal(result.state, plain.state)
   straight = ck.train_with_checkpoints(V0_TRAINER, _init(V0_TRAINER), SWEEP.hparams, 4, 2)
   for x, y in zip(jax.tree.leaves(result.state), jax.tree.leaves(straight.state)):
-    x, y = np.asarray(x, float), np.asarray(y, float)
-    np.testing.assert_allclose(x, y, rtol=1e-4, atol=max(1e-5, 1e-4 * np.abs(y).max(initial=0.0)))
+    np.testing.assert_allclose(np.asarray(x, float), np.asarray(y, float), rtol=1e-4, atol=1e-5)
   assert set(result.metrics) == set(straight.metrics)
   for name, want in straight.metrics.items():
     got = result.metrics[name]
