@@ -93,6 +93,7 @@ def test_ten_straight_equals_five_save_restore_five(saved, tmp_path):
   assert all(v.shape == (2, 5) for v in restored.metrics.values())
   result = train_with_checkpoints(TRAINER, restored.state, SWEEP.hparams, 10, 5, fresh, meta=meta,
                                      metrics=restored.metrics, seconds=restored.seconds)
+  # Exact: the library's promise on the CPU (docs/checkpoints.md, "Resume is exact").
   _assert_trees_equal(straight_state, result.state)
   assert set(result.metrics) == set(straight_metrics)
   for name, value in straight_metrics.items():
