@@ -52,7 +52,7 @@ from dpp_jax import operators
 from dpp_jax.batching import every_run
 from dpp_jax.buffer import (Buffer, Transitions, buffer_add, buffer_init, buffer_valid_mask, masked_mean, newest_rows,
                             quarantine)
-from dpp_jax.env import Env
+from dpp_jax.env import Env, StepOnce
 from dpp_jax.hparams import HParams, check_positive_int, hparams_violations, validate_hparams
 from dpp_jax.learners.base import CapacityPlan, Learner, policy_snapshot
 
@@ -141,8 +141,25 @@ class Trainer(NamedTuple):
   config: TrainConfig
 
 
+def step_traced_once(env: Env) -> Env:
+  """`env` with its `step` under one nested `jax.jit` (`dpp_jax.env.StepOnce`), so a program
+  traces the step once however many rollouts it holds: the exploration and the greedy test
+  rollouts, and each capacity bucket's copy of the iteration (`bucketed_run`). The jit
+  traces the step at one run's shapes and vmap batches that jaxpr, so tracing an MJX step
+  (seconds for the bottle cap) is paid once; XLA inlines the call, so the computation is the
+  same. An env that cannot be a static jit argument (unhashable) is returned as it is."""
+  if isinstance(env, StepOnce):
+    return env
+  try:
+    hash(env)
+  except TypeError:
+    return env
+  return StepOnce(env)
+
+
 def rollout(env: Env, params, policy_logits_fn, key, num_steps: int, greedy: bool):
-  """One rollout of `num_steps` from `env.reset`.
+  """One rollout of `num_steps` from `env.reset`, the env's step traced once per program
+  (`step_traced_once`).
 
   Args:
     policy_logits_fn: obs [d_s] -> [A] logits (η_explore·Ψ) or preferences (greedy).
@@ -151,6 +168,7 @@ def rollout(env: Env, params, policy_logits_fn, key, num_steps: int, greedy: boo
   Returns:
     (Transitions [J, ...], final env state).
   """
+  env = step_traced_once(env)
   key_reset, key_steps = jax.random.split(key)
   state0 = env.reset(params, key_reset)
 
