@@ -53,6 +53,7 @@ import jax  # noqa: E402
 
 import dpp_jax  # noqa: E402
 import envs_mjx  # noqa: E402
+from dpp_jax.learners import KernelExecution  # noqa: E402
 from dpp_jax.outputs import device_name, write_json  # noqa: E402
 from dpp_jax.recipe import recipe_of  # noqa: E402
 from dpp_jax.sweep import make_sweep  # noqa: E402
@@ -135,8 +136,8 @@ def apply_variant(variant: str, env, recipe):
 # One change to the recipe or the env: (env, recipe) -> (env, recipe).
 VARIANTS: dict[str, Callable] = {
   "base": lambda env, r: (env, r),
-  "buckets=0": lambda env, r: (env, dataclasses.replace(r, learner=dict(r.learner, buckets=0))),
-  "buckets=256": lambda env, r: (env, dataclasses.replace(r, learner=dict(r.learner, buckets=256))),
+  "buckets=0": lambda env, r: (env, dataclasses.replace(r, learner=dict(r.learner, execution=KernelExecution(buckets=0)))),
+  "buckets=256": lambda env, r: (env, dataclasses.replace(r, learner=dict(r.learner, execution=KernelExecution(buckets=256)))),
   "keep_best=0": lambda env, r: (env, dataclasses.replace(r, keep_best=False)),
   "stop_at_success=1": lambda env, r: (env, dataclasses.replace(r, stop_at_success=True)),
   "successor_rows=0": lambda env, r: (env, dataclasses.replace(r, learner=dict(r.learner, successor_rows=False))),
@@ -181,7 +182,8 @@ SIZE_PROGRAMS: dict[str, Callable[[], Program]] = {
   "klspi-2": lambda: _tiny_program("klspi-2", envs_mjx.make_env("reacher", dof=2), "klspi"),
   "lspi-pendulum": lambda: _tiny_program("lspi-pendulum", envs_mjx.make_env("pendulum"), "lspi"),
   # two capacity buckets (16, 64): the bucketed loop of the 10-DOF-and-up recipes
-  "kdpp-5-buckets": lambda: _tiny_program("kdpp-5-buckets", reacher(5), capacity=64, buckets=16),
+  "kdpp-5-buckets": lambda: _tiny_program("kdpp-5-buckets", reacher(5), capacity=64,
+                                              execution=KernelExecution(buckets=16)),
 }
 
 
