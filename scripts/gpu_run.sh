@@ -125,6 +125,12 @@ for s in "$@"; do
     eaip) stage eaip 120 python3 -m scripts.bench.bench_eaip --queries 1000 --baseline-queries 100 ;;  # dtw-python row only if its wheel is carried
     render) MUJOCO_GL=egl stage render 40 python3 -m scripts.studies.render_hand --gl egl --task finger \
               --checkpoint /tmp/ckpt/finger --out /tmp/res/render ;;
+    # issue 35: the main programs' HLO size, compile and run seconds on the card (scripts/bench/compile_budget.py).
+    compile_budget) stage compile_budget 300 python3 -m scripts.bench.compile_budget --rows "${CB_ROWS:-readme,reacher-5,reacher-10,klspi-10,cap}" --run "${CB_RUN:-readme,reacher-5,reacher-10}" \
+                      --json /tmp/res/compile_budget_gpu.json ;;
+    # issue 37: the quick test tier on this machine's CPU (another x86 machine than the project's), JAX on the CPU.
+    quick_tier_cpu) stage quick_tier_cpu 420 env JAX_PLATFORMS=cpu python3 -m pytest -q -n 8 --dist loadfile \
+                      -m "not integration" -p no:cacheprovider ;;
     *) echo "unknown stage $s" | tee -a "$OUT/stages.txt" ;;
   esac
   tar -cf "$OUT/res.tar" -C /tmp res
