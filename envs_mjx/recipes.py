@@ -28,8 +28,8 @@ _REACHER_SOURCE = "docs/results/chapter5.md"
 # J = 100 steps from 20 DOF on (`envs_mjx.reacher.success_step_bound`).
 REACHER_ROWS = {
   "relative": (
-    (2, 0.7, 0.025, RAW_RADIAN_ACTION_BANDWIDTH, 0.01, 1024, False),
-    (5, 0.7, 0.05, 3.0, 0.01, 1024, False),
+    (2, 0.5, 0.05, 3.0, 0.01, 1024, False),
+    (5, 1.0, 0.05, 3.0, 0.01, 1024, False),
     (10, 0.7, 0.1, 3.0, 0.01, 4096, True),
     (20, 1.5, 0.05, 3.0, 0.01, 4096, True),
     (40, 2.0, 0.05, 3.0, 0.01, 4096, True),
