@@ -125,6 +125,11 @@ for s in "$@"; do
     eaip) stage eaip 120 python3 -m scripts.bench.bench_eaip --queries 1000 --baseline-queries 100 ;;  # dtw-python row only if its wheel is carried
     render) MUJOCO_GL=egl stage render 40 python3 -m scripts.studies.render_hand --gl egl --task finger \
               --checkpoint /tmp/ckpt/finger --out /tmp/res/render ;;
+    # issue 33: chapter 5 on the thesis's task (relative angles at every n): the jobs of one call side by side
+    # (scripts/run_parallel.py, so their compiles overlap), each choosing on seeds 0-9 and running fresh seeds from 1000
+    # through the same compiled program (scripts/studies/ch5_relative.py). CH5R_JOBS: ..._a.jobs, then _b.
+    ch5_relative) stage ch5_relative${CH5R_TAG:-} 550 python3 scripts/run_parallel.py --jobs "${CH5R_JOBS:-scripts/studies/ch5_relative_a.jobs}" \
+                    --res /tmp/res --tar "$OUT/res.tar" --start-deadline "${CH5R_START:-30}" --planned-for 79.6 ;;
     # issue 35: the main programs' HLO size, compile and run seconds on the card (scripts/bench/compile_budget.py).
     compile_budget) stage compile_budget 300 python3 -m scripts.bench.compile_budget --rows "${CB_ROWS:-readme,reacher-5,reacher-10,klspi-10,cap}" --run "${CB_RUN:-readme,reacher-5,reacher-10}" \
                       --json /tmp/res/compile_budget_gpu.json ;;
