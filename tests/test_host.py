@@ -421,13 +421,16 @@ def test_greedy_test_rollout_stops_at_done_and_scores_by_the_metric(episodic):
 
 
 def test_host_test_score_is_train_test_score_in_numpy():
-  rewards = [np.float32(0.1) * k for k in range(1, 40)]
+  """The host loop scores with `train.test_score` and NumPy as its array module: float32 in,
+  float32 out, NumPy's own sum (the host's order of addition), the jnp score to rounding."""
+  rewards = np.asarray([np.float32(0.1) * k for k in range(1, 40)], np.float32)
   for metric in ("last", "sum"):
-    got = H.host_test_score(rewards, metric, np.float32)
+    got = train_test_score(rewards, metric, xp=np)
     assert got.dtype == np.float32
     np.testing.assert_allclose(got, train_test_score(jnp.asarray(rewards), metric), rtol=1e-6)
-  assert H.host_test_score(rewards, "sum", np.float32) == np.sum(np.asarray(rewards, np.float32))  # NumPy's sum
-  assert H.host_test_score([-3.0], "last", np.float32) == -3.0
+  # bit-equal by construction: the same NumPy reduction on the same array
+  assert train_test_score(rewards, "sum", xp=np) == np.sum(rewards)
+  assert train_test_score(np.asarray([-3.0], np.float32), "last", xp=np) == -3.0
 
 
 def test_host_metrics_success_is_strict_and_nan_covers_the_test():

@@ -17,7 +17,7 @@ import numpy as np
 import envs_mjx
 from dpp_jax import train as train_module
 from dpp_jax.hparams import HParams
-from dpp_jax.learners import kdpp
+from dpp_jax.learners import KernelExecution, kdpp
 from dpp_jax.sweep import make_sweep
 from dpp_jax.recipe import recipe_of
 from dpp_jax.train import TrainConfig, make_train
@@ -39,11 +39,13 @@ class CountingLine(LineWorld):
 
 def test_env_step_traced_once_per_program():
   env = CountingLine()
-  learner = kdpp(env.spec, capacity=64, buckets=16)  # two buckets: two copies of the iteration
+  learner = kdpp(env.spec, capacity=64, execution=KernelExecution(buckets=16))  # two buckets: two copies of the iteration
   assert learner.capacity.ladder == (16, 64)
   config = TrainConfig(iterations=2, rollouts=2, steps=8, keep_best=True)
   sweep = make_sweep(HParams(), seeds=range(2))
-  jax.jit(jax.vmap(make_train(env, learner, config))).trace(sweep.keys, sweep.hparams)
+  train = make_train(env, learner, config)  # its env check traces one step (`check_env`)
+  env.step_traces = 0
+  jax.jit(jax.vmap(train)).trace(sweep.keys, sweep.hparams)
   # inline: exploration and test rollouts in each of the two copies, 4 traces
   assert env.step_traces == 1
 
