@@ -86,7 +86,7 @@ def recipe_program(name: str, env, *, algo: str | None = None, recipe=None, seed
   recipe = recipe_of(env) if recipe is None else recipe
   env, recipe, context = apply_variant(variant, env, recipe)
   x64 = bool(recipe.x64)
-  with x64_mode(x64):
+  with jax.enable_x64(x64):
     learner, config, hparams = dpp_jax.from_recipe(env, recipe, algo=algo)
     sweep = make_sweep(hparams, seeds=seeds, grid=grid)
 
@@ -140,6 +140,7 @@ VARIANTS: dict[str, Callable] = {
   "keep_best=0": lambda env, r: (env, dataclasses.replace(r, keep_best=False)),
   "stop_at_success=1": lambda env, r: (env, dataclasses.replace(r, stop_at_success=True)),
   "successor_rows=0": lambda env, r: (env, dataclasses.replace(r, learner=dict(r.learner, successor_rows=False))),
+  "kinematics=analytic": lambda env, r: (dataclasses.replace(env, kinematics="analytic"), r),  # the reacher only
 }
 
 
@@ -188,16 +189,10 @@ SIZE_PROGRAMS: dict[str, Callable[[], Program]] = {
 # ----------------------------------------------------------------------------- measuring
 
 
-@contextlib.contextmanager
-def x64_mode(on: bool):
-  with jax.enable_x64(on):
-    yield
-
-
 def lower(program: Program, iterations: int | None = None):
   """(lowered, trace seconds, lower seconds): ``jax.jit(jax.vmap(train))`` of a freshly built
   train, traced (Python, jaxpr) and lowered (StableHLO) apart."""
-  with x64_mode(program.x64), program.context():
+  with jax.enable_x64(program.x64), program.context():
     train = program.build(iterations)
     start = time.perf_counter()
     traced = jax.jit(jax.vmap(train)).trace(program.sweep.keys, program.sweep.hparams)
@@ -347,7 +342,7 @@ def hlo_summary(text: str, breakdown: bool = False) -> dict:
   return out
 
 
-def function_counts(stacks, top: int = 40) -> dict:
+def function_counts(stacks, top: int = 80) -> dict:
   """The `top` library functions (dpp_jax/, envs_mjx/) by the instructions that ran in them,
   callees included (an instruction counts once per function on its stack)."""
   counts = collections.Counter()
@@ -415,7 +410,7 @@ def run_program(program: Program, iterations: int) -> dict:
   start = time.perf_counter()
   compiled = lowered.compile()
   compile_s = time.perf_counter() - start
-  with x64_mode(program.x64):
+  with jax.enable_x64(program.x64):
     args = (program.sweep.keys, program.sweep.hparams)
     jax.block_until_ready(compiled(*args))
     start = time.perf_counter()
@@ -427,7 +422,10 @@ def run_program(program: Program, iterations: int) -> dict:
 
 
 def versions() -> dict:
-  return dict(jax=jax.__version__, jaxlib=metadata.version("jaxlib"), platform=jax.default_backend())
+  """What the StableHLO text depends on besides the code: jax, jaxlib, MuJoCo (MJX's
+  lowering) and the backend."""
+  return dict(jax=jax.__version__, jaxlib=metadata.version("jaxlib"), mujoco=metadata.version("mujoco"),
+              platform=jax.default_backend())
 
 
 def program_sizes(names=None) -> dict:
