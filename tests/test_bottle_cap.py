@@ -249,14 +249,24 @@ GOLDEN = os.path.join(os.path.dirname(__file__), "data", "bottle_cap_default_rol
 def test_defaults_match_the_recorded_rollout():
   """`BottleCap()` behaves as before the timing and scale became arguments: the rollout of
   `_default_run` against the one recorded with the code of commit e782bfb
-  (tests/data/make_bottle_cap_default_rollout.py), at the tests' XLA level -O1. The same
-  program on the same build: equal to the bit."""
+  (tests/data/make_bottle_cap_default_rollout.py), at the tests' XLA level -O1. A recording
+  from one machine: another x86 CPU may compile the contact physics with other roundings (FMA,
+  vector width), so the floats are compared to float32 rounding over 50 steps, not to the bit
+  (docs/testing.md); integer and boolean leaves stay exact."""
   _, (states, rewards, obs) = _default_run()
   golden = np.load(GOLDEN)
-  np.testing.assert_array_equal(rewards, golden["rewards"])
-  np.testing.assert_array_equal(obs, golden["obs"])
+
+  def close(got, want, name):
+    got, want = np.asarray(got), np.asarray(want)
+    if np.issubdtype(want.dtype, np.floating):
+      np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5, err_msg=name)
+    else:
+      np.testing.assert_array_equal(got, want, err_msg=name)
+
+  close(rewards, golden["rewards"], "rewards")
+  close(obs, golden["obs"], "obs")
   for name, value in states._asdict().items():
-    np.testing.assert_array_equal(value, golden[f"state_{name}"], err_msg=name)
+    close(value, golden[f"state_{name}"], name)
   # The static pieces: the same env, spec threshold and params as before.
   assert ENV == BottleCap(control_period=0.25, action_time=0.25, reward_scale=1.0)
   assert (ENV.substeps, ENV.valve_substeps) == (125, 125)
